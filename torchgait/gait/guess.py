@@ -1,0 +1,218 @@
+"""A walking-like initial guess that needs no user input.
+
+The guess is built in task space and turned into joint angles by inverse
+kinematics, then into spline control points by least squares:
+  1. footholds from the LT1 start/end targets and the stepping plan (equal steps);
+  2. each foot flat on its foothold while in contact, a min-jerk arc with a
+     5 cm lift while it swings (single support of the other foot);
+  3. the pelvis upright, its x moving over the stance foot during single support
+     and between feet in double support, its y over the stance foot, its height
+     set so that the legs reach both footholds in double support;
+  4. analytic leg IK (hip abduction in the frontal plane, hip/knee in the leg
+     plane, ankle keeping the foot flat), arms swinging opposite to the legs;
+  5. a least-squares fit of the spline control points to these histories, on
+     dense samples, with the guessed stage durations.
+The guess is kinematically close to feasible (feet flat and still in contact),
+not dynamically: the solver then moves the ZMP into the BOS.
+This expects the kim2008 topology (DOF names of configs/models/kim2008.yaml).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .. import spline
+from ..model.kinematics import forward_kinematics
+from .problem import GaitProblem
+
+
+def _minjerk(s: torch.Tensor) -> torch.Tensor:
+    s = s.clamp(0, 1)
+    return s ** 3 * (10 - 15 * s + 6 * s ** 2)
+
+
+def _hermite(t: torch.Tensor, tk: torch.Tensor, vk: torch.Tensor) -> torch.Tensor:
+    """C1 cubic Hermite through waypoints, Catmull-Rom slopes inside, zero slope at both ends.
+
+    t (B, M), tk / vk (B, K) -> (B, M). Repeated waypoint times are allowed (zero-length pieces).
+    """
+    dt = (tk[:, 2:] - tk[:, :-2]).clamp(min=1e-9)
+    m = torch.cat([torch.zeros_like(vk[:, :1]), (vk[:, 2:] - vk[:, :-2]) / dt,
+                   torch.zeros_like(vk[:, :1])], -1)
+    idx = torch.searchsorted(tk.contiguous(), t.contiguous(), right=True).clamp(1, tk.shape[1] - 1)
+    t0, t1 = tk.gather(1, idx - 1), tk.gather(1, idx)
+    v0, v1 = vk.gather(1, idx - 1), vk.gather(1, idx)
+    m0, m1 = m.gather(1, idx - 1), m.gather(1, idx)
+    h = (t1 - t0).clamp(min=1e-9)
+    s = ((t - t0) / h).clamp(0, 1)
+    h00, h10 = 2 * s ** 3 - 3 * s ** 2 + 1, s ** 3 - 2 * s ** 2 + s
+    h01, h11 = -2 * s ** 3 + 3 * s ** 2, s ** 3 - s ** 2
+    return h00 * v0 + h10 * h * m0 + h01 * v1 + h11 * h * m1
+
+
+def initial_guess(problem: GaitProblem, ds_duration: float = 0.3, ss_duration: float = 0.8,
+                  lift: float = 0.05, heel_pitch: float = 0.35, fit_samples: int = 16) -> torch.Tensor:
+    """Design vector x (B, n_var) of a walking-like motion for every variant.
+
+    Args:
+        problem: the batch problem.
+        ds_duration, ss_duration: guessed double / single support durations [s]
+            (raised to d_min where needed).
+        lift: swing foot lift [m]. heel_pitch: rear foot pitch at toe-off [rad].
+        fit_samples: dense samples per segment for the fit.
+    """
+    P, sk = problem, problem.skel
+    B, G, D = P.B, P.G, P.D
+    opts = dict(dtype=sk.dtype, device=sk.device)
+    stages = P.plan.stages
+    dur = torch.tensor([ds_duration if s.endswith("DS") else ss_duration for s in stages], **opts)
+    # the first and last double support start / end at rest: give them time to accelerate
+    if stages[0].endswith("DS"):
+        dur[0] = 2 * ds_duration
+    if stages[-1].endswith("DS") and len(stages) > 1:
+        dur[-1] = 2 * ds_duration
+    d_stage = torch.maximum(dur[None].expand(B, G), P.d_min[:, None] * 1.05)
+    k = P.settings.segments_per_stage
+    d_outer = (d_stage[:, :1] / k).expand(B, 4).clone().clamp(min=0) + 0.0
+    d_outer = torch.maximum(d_outer, P.d_min[:, None] / k * 1.05)
+    knots = P.knots(d_stage, d_outer)
+    T_stage = torch.cat([torch.zeros(B, 1, **opts), d_stage.cumsum(-1)], -1)  # (B, G+1)
+
+    # body dimensions (per variant)
+    di = sk.dof_index
+    off = sk.dof_offset                                   # (B, D, 3)
+    hip_off = {s: off[:, di(f"hip_abduction_{s}")] for s in "lr"}
+    thigh = -off[:, di("knee_extension_r"), 2]
+    shank = -off[:, di("ankle_plantarflexion_r"), 2]
+    toe_off = off[:, di("toe_extension_l")]               # ankle -> toe joint (L12, 0, -L11)
+    lt1_local = sk.point_local[:, sk.point_names.index("LT1")]  # toe joint -> LT1
+    ankle_h = -toe_off[:, 2]
+    # footholds as the x of the toe joint (ball); the rear foot swings to the front + step
+    swings = P.plan.swing_counts()
+    dx = (P.x_final[:, 0] - P.x_init[:, 0])
+    step = dx / (2 * swings["L"]) if swings["L"] > 0 else torch.full_like(dx, 0.4)
+    front = "L" if stages[0] in ("LDS", "RSS") else "R"
+    ball_x0 = {"L": P.x_init[:, 0] - lt1_local[:, 0]}
+    ball_x0["R"] = ball_x0["L"] + (-step if front == "L" else step)
+    ankle_y = {"L": P.x_init[:, 1] - lt1_local[:, 1] - toe_off[:, 1]}
+    ankle_y["R"] = ankle_y["L"] + hip_off["r"][:, 1] - hip_off["l"][:, 1]
+    hold = {f: [ball_x0[f]] for f in "LR"}
+    swing_of = lambda s, f: (s == "LSS" and f == "R") or (s == "RSS" and f == "L")  # noqa: E731
+    for s in stages:
+        for f in "LR":
+            other = "R" if f == "L" else "L"
+            hold[f].append(hold[other][-1] + step if swing_of(s, f) else hold[f][-1])
+    # dense fit samples
+    tt, seg = spline.segment_sample_times(knots, fit_samples, include_end=True)
+    stage_of = (seg // k).clamp(max=G - 1)
+    M = tt.shape[1]
+    # per foot: ball (toe joint) path and foot pitch; the rear foot in double support
+    # rolls over its ball (heel lifts, toes stay flat) before it swings
+    ankle, pitch = {}, {}
+    for f in "LR":
+        bx = torch.zeros(B, M, **opts)
+        bz = torch.zeros(B, M, **opts)
+        ph = torch.zeros(B, M, **opts)
+        for g, s in enumerate(stages):
+            sel = stage_of == g
+            u = ((tt[:, sel] - T_stage[:, g:g + 1]) / d_stage[:, g:g + 1]).clamp(0, 1)
+            a, b = hold[f][g], hold[f][g + 1]
+            bx[:, sel] = a[:, None] + (b - a)[:, None] * _minjerk(u)
+            rolls_next = g + 1 < G and swing_of(stages[g + 1], f)
+            if swing_of(s, f):
+                bz[:, sel] = lift * torch.sin(math.pi * u) ** 2
+                ph[:, sel] = heel_pitch * (1 - _minjerk(u))
+            elif s.endswith("DS") and rolls_next:
+                ph[:, sel] = heel_pitch * _minjerk(u)
+        c, sn = torch.cos(ph), torch.sin(ph)
+        lx, lz = -toe_off[:, 0:1], -toe_off[:, 2:3]   # ankle relative to the ball, foot flat
+        ankle[f] = torch.stack([bx + lx * c + lz * sn, ankle_y[f][:, None].expand(B, M),
+                                bz - lx * sn + lz * c], -1)
+        pitch[f] = ph
+
+    # pelvis waypoints: mid-feet at rest at start and end; during single support it passes
+    # over the stance foot, from its ankle to its ball
+    ymid = 0.5 * (ankle_y["L"] + ankle_y["R"])
+    mid = lambda g: 0.5 * (hold["L"][g] + hold["R"][g]) - toe_off[:, 0]  # noqa: E731
+    wp_t, wp_x, wp_y = [T_stage[:, 0]], [mid(0)], [ymid]
+    for g, s in enumerate(stages):
+        if s.endswith("SS"):
+            f = s[0]
+            ax = hold[f][g] - toe_off[:, 0]
+            sway = 0.8 * (ankle_y[f] - ymid)
+            wp_t += [T_stage[:, g], T_stage[:, g + 1]]
+            wp_x += [ax - 0.02, ax + 0.6 * toe_off[:, 0]]
+            wp_y += [ymid + sway, ymid + sway]
+    wp_t.append(T_stage[:, -1])
+    wp_x.append(mid(G))
+    wp_y.append(ymid)
+    wp_t, wp_x, wp_y = (torch.stack(v, -1) for v in (wp_t, wp_x, wp_y))
+    px, py = _hermite(tt, wp_t, wp_x), _hermite(tt, wp_t, wp_y)
+    # height: the stance knee is bent by about 20 deg; in double support the rear heel lifts
+    leg = thigh + shank
+    reach = torch.sqrt((0.985 * leg) ** 2 - (0.3 * step) ** 2)
+    pz = (ankle_h + reach - hip_off["l"][:, 2])[:, None].expand(B, M)
+
+    q = torch.zeros(B, M, D, **opts)
+    q[..., di("pelvis_tx")], q[..., di("pelvis_ty")], q[..., di("pelvis_tz")] = px, py, pz
+    pelvis = torch.stack([px, py, pz], -1)
+    sgn = lambda name: float(sk.dof_axis[di(name)].sum())  # noqa: E731  (axes are +-unit)
+    for f, s in (("L", "l"), ("R", "r")):
+        d = ankle[f] - (pelvis + hip_off[s][:, None])
+        ell = torch.sqrt(d[..., 1] ** 2 + d[..., 2] ** 2)
+        alpha = torch.atan2(d[..., 1], -d[..., 2])           # rotation about +x
+        r = torch.sqrt(d[..., 0] ** 2 + ell ** 2).clamp(max=0.995 * (thigh + shank)[:, None])
+        a, b = thigh[:, None], shank[:, None]
+        cos_k = ((a ** 2 + b ** 2 - r ** 2) / (2 * a * b)).clamp(-1, 1)
+        flex = math.pi - torch.acos(cos_k)                   # knee flexion >= 0
+        theta_t = torch.atan2(-d[..., 0], ell)
+        gamma = torch.acos(((a ** 2 + r ** 2 - b ** 2) / (2 * a * r)).clamp(-1, 1))
+        th1 = theta_t - gamma                                # thigh pitch about +y
+        th2 = th1 + flex                                     # shank pitch about +y
+        q[..., di(f"hip_abduction_{s}")] = alpha / sgn(f"hip_abduction_{s}")
+        q[..., di(f"hip_extension_{s}")] = th1
+        q[..., di(f"knee_extension_{s}")] = -flex
+        q[..., di(f"ankle_plantarflexion_{s}")] = pitch[f] - th2
+        q[..., di(f"toe_extension_{s}")] = pitch[f]
+        q[..., di(f"ankle_inversion_{s}")] = -alpha / sgn(f"ankle_inversion_{s}")
+    # arms swing opposite to the legs; elbows slightly bent
+    q[..., di("shoulder_flexion_r")] = -0.6 * q[..., di("hip_extension_l")]
+    q[..., di("shoulder_flexion_l")] = -0.6 * q[..., di("hip_extension_r")]
+    q[..., di("elbow_flexion_r")] = 0.25
+    q[..., di("elbow_flexion_l")] = 0.25
+    q[..., di("shoulder_abduction_r")] = 0.05
+    q[..., di("shoulder_abduction_l")] = 0.05
+
+    ctrl = fit_control_points(knots, tt, seg, q, static_ends=True)
+    return P.pack(ctrl, d_stage, d_outer)
+
+
+def fit_control_points(knots: torch.Tensor, t: torch.Tensor, segment: torch.Tensor,
+                       q: torch.Tensor, smooth: float = 1e-6,
+                       static_ends: bool = False) -> torch.Tensor:
+    """Least-squares spline fit. knots (B, K), t (B, M), segment (M,), q (B, M, D) -> ctrl (B, D, n_ctrl).
+
+    With `static_ends`, qd = qdd = 0 at both ends of the interval are imposed as heavily
+    weighted rows (Eq. 32), so the guess already starts and ends at rest.
+    """
+    B, M, D = q.shape
+    n_ctrl = knots.shape[1] - 2
+    n_seg = n_ctrl - 3
+    eye = torch.eye(n_ctrl, dtype=q.dtype, device=q.device)
+    basis = eye[None].expand(B, -1, -1).contiguous()
+    A = spline.evaluate(basis, knots, t, segment)[0]  # (B, M, n_ctrl)
+    rows, rhs = [A], [q]
+    if static_ends:
+        te = torch.stack([knots[:, 2], knots[:, n_seg + 2]], -1)
+        _, A1, A2 = spline.evaluate(basis, knots, te, torch.tensor([0, n_seg - 1], device=q.device))
+        w = 1e3 * M ** 0.5
+        rows += [w * A1, w * A2]
+        rhs += [torch.zeros(B, 2, D, dtype=q.dtype, device=q.device)] * 2
+    A = torch.cat(rows, 1)
+    y = torch.cat(rhs, 1)
+    # second-difference smoothing keeps the outer control points determined
+    Dm = eye[2:] - 2 * eye[1:-1] + eye[:-2]
+    lhs = A.transpose(1, 2) @ A + smooth * M * (Dm.T @ Dm)[None]
+    return torch.linalg.solve(lhs, A.transpose(1, 2) @ y).transpose(1, 2)

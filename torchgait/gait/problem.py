@@ -1,0 +1,251 @@
+"""The gait optimization problem for a batch of B variants (Kim et al. 2008, Sec. 3).
+
+Design variables per variant (Eq. 24), packed in one vector x (B, n):
+    ctrl      (D, n_ctrl)  spline control points of the 31 coordinates,
+    z_stage   (G,)         stage durations d = d_min + softplus(z)  (>= d_min by construction),
+    z_outer   (4,)         the four knot gaps outside the simulated interval, >= d_min / k.
+Every stage is split into k = `segments_per_stage` equal spline segments (the paper
+uses k = 1 and allows "one or more"), each sampled at `samples_per_segment` uniform
+instants (Eq. 40); the final instant is sampled too, for the end conditions.
+
+`GaitProblem.evaluate(x)` returns every constraint family's residuals (B, ...) in its own
+unit and the cost terms (B,); the solver turns them into a penalised objective.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from .. import spline
+from ..dynamics import igf_wrench, trunk_tilt
+from ..model.kinematics import Kinematics, forward_kinematics
+from ..model.skeleton import Skeleton
+from . import constraints as C
+from .stepping import SteppingPlan
+
+COST_TERMS = ("utp", "joint_acceleration", "total_time")
+
+
+@dataclass(frozen=True)
+class ProblemSettings:
+    """How the problem is discretised and what it minimises.
+
+    segments_per_stage: spline segments per gait stage (k).
+    samples_per_segment: samples inside each segment (Eq. 40).
+    cost_weights: {term: weight}, terms from COST_TERMS; the paper uses UTP alone.
+    tolerances: {family: tol} overrides of constraints.FAMILIES tolerances.
+    families: the constraint families imposed (default: all).
+    """
+
+    segments_per_stage: int = 3
+    samples_per_segment: int = 2
+    cost_weights: dict = field(default_factory=lambda: {"utp": 1.0})
+    tolerances: dict = field(default_factory=dict)
+    families: tuple = tuple(C.FAMILIES)
+
+    def __post_init__(self):
+        for k in ("segments_per_stage", "samples_per_segment"):
+            v = getattr(self, k)
+            if int(v) != v or v < 1:
+                raise ValueError(f"{k} = {v!r}: must be an integer >= 1")
+        for k, w in self.cost_weights.items():
+            if k not in COST_TERMS:
+                raise ValueError(f"cost_weights.{k}: unknown cost term; allowed {list(COST_TERMS)}")
+            if not w >= 0:
+                raise ValueError(f"cost_weights.{k} = {w!r}: must be >= 0")
+        for k in list(self.tolerances) + list(self.families):
+            if k not in C.FAMILIES:
+                raise ValueError(f"unknown constraint family {k!r}; allowed {list(C.FAMILIES)}")
+
+    def tol(self, family: str) -> float:
+        return float(self.tolerances.get(family, C.FAMILIES[family].tol))
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Everything computed at one design point, B variants, N samples.
+
+    t: (B, N) sample times [s]; q, qd, qdd: (B, N, D); kin: Kinematics at the samples;
+    zmp, com: (B, N, 3); yaw: (B, N); residuals: {family: (B, m_f)} flattened residuals;
+    cost: {term: (B,)}; stage_durations: (B, G); tilt: (B, N) trunk tilt [rad];
+    weights: (B, N) quadrature weights of Eq. 25 [s].
+    """
+
+    t: torch.Tensor
+    q: torch.Tensor
+    qd: torch.Tensor
+    qdd: torch.Tensor
+    kin: Kinematics
+    zmp: torch.Tensor
+    com: torch.Tensor
+    yaw: torch.Tensor
+    residuals: dict
+    cost: dict
+    stage_durations: torch.Tensor
+    tilt: torch.Tensor
+    weights: torch.Tensor
+
+
+def softplus_inv(y: torch.Tensor) -> torch.Tensor:
+    """Inverse of softplus for y > 0, stable for large and small y."""
+    return y + torch.log(-torch.expm1(-y))
+
+
+class GaitProblem:
+    """B gait variants sharing a stepping plan and a discretisation.
+
+    Args:
+        skel: Skeleton with B bodies (or 1, broadcast).
+        plan: SteppingPlan (shared by the batch).
+        gravity: (B, 3) gravity in the ground frame [m/s^2].
+        x_init, x_final: (B, 3) LT1 targets at start and end [m].
+        mu: (B,) friction coefficient; d_min: (B,) minimum stage duration [s];
+        y_max: (B,) yaw moment bound [N m].
+        settings: ProblemSettings.
+    """
+
+    def __init__(self, skel: Skeleton, plan: SteppingPlan, gravity, x_init, x_final, mu, d_min,
+                 y_max, settings: ProblemSettings | None = None):
+        self.settings = settings or ProblemSettings()
+        self.plan = plan
+        g = torch.as_tensor(gravity, dtype=skel.dtype, device=skel.device)
+        self.B = g.shape[0]
+        opts = dict(dtype=skel.dtype, device=skel.device)
+
+        def per_variant(v, name, shape=()):
+            v = torch.as_tensor(v, **opts)
+            v = v.expand(self.B, *shape) if v.dim() == len(shape) else v
+            if tuple(v.shape) != (self.B, *shape):
+                raise ValueError(f"{name} has shape {tuple(v.shape)}, expected ({self.B}, *{shape})")
+            return v.clone()
+
+        self.skel = skel if skel.batch_size == self.B else skel.expand(self.B)
+        self.gravity = per_variant(g, "gravity", (3,))
+        self.x_init = per_variant(x_init, "x_init", (3,))
+        self.x_final = per_variant(x_final, "x_final", (3,))
+        self.mu = per_variant(mu, "mu")
+        self.d_min = per_variant(d_min, "d_min")
+        self.y_max = per_variant(y_max, "y_max")
+        if not bool((self.d_min > 0).all()):
+            raise ValueError(f"d_min = {self.d_min.tolist()}: must be > 0 s")
+        k, ns = self.settings.segments_per_stage, self.settings.samples_per_segment
+        self.G = plan.n_stages
+        self.n_seg = self.G * k
+        self.n_ctrl = self.n_seg + 3
+        self.D = self.skel.n_dof
+        self.n_var = self.D * self.n_ctrl + self.G + 4
+        # sample structure: stage index of every sample (the final instant is in the last stage)
+        seg = torch.arange(self.n_seg).repeat_interleave(ns)
+        self.sample_segment = torch.cat([seg, seg.new_tensor([self.n_seg - 1])]).to(skel.device)
+        self.sample_stage = self.sample_segment // k
+        self.contact = plan.contact.to(skel.device)[self.sample_stage]          # (N, P)
+        self.bos_edges = plan.bos_edges.to(skel.device)[self.sample_stage]      # (N, E, 2)
+        self.bos_mask = plan.bos_mask.to(skel.device)[self.sample_stage]        # (N, E)
+        self.N = self.sample_segment.numel()
+        self.lt1 = self.skel.point_names.index("LT1")
+        self.pelvis_frame = int(self.skel.segment_frame[self.skel.segment_index("pelvis")])
+        # x_sp3 of Eq. 27: the centre of the third spinal joint = origin of the thorax frame
+        self.sp3_frame = int(self.skel.segment_frame[self.skel.segment_index("thorax")])
+        self.weight = self.skel.total_mass() * self.gravity.norm(dim=-1)        # (B,) [N]
+
+    # ------------------------------------------------------------------ packing
+    def pack(self, ctrl: torch.Tensor, stage_durations: torch.Tensor,
+             outer_durations: torch.Tensor) -> torch.Tensor:
+        """(B, D, n_ctrl), (B, G), (B, 4) -> x (B, n_var). Durations must exceed their bounds."""
+        k = self.settings.segments_per_stage
+        z_s = softplus_inv(stage_durations - self.d_min[:, None])
+        z_o = softplus_inv(outer_durations - self.d_min[:, None] / k)
+        return torch.cat([ctrl.flatten(1), z_s, z_o], -1)
+
+    def unpack(self, x: torch.Tensor):
+        """x (B, n_var) -> ctrl (B, D, n_ctrl), stage durations (B, G), outer gaps (B, 4)."""
+        nc = self.D * self.n_ctrl
+        ctrl = x[:, :nc].reshape(-1, self.D, self.n_ctrl)
+        k = self.settings.segments_per_stage
+        d_stage = self.d_min[:, None] + F.softplus(x[:, nc:nc + self.G])
+        d_outer = self.d_min[:, None] / k + F.softplus(x[:, nc + self.G:])
+        return ctrl, d_stage, d_outer
+
+    def knots(self, d_stage: torch.Tensor, d_outer: torch.Tensor) -> torch.Tensor:
+        """(B, G), (B, 4) -> knots (B, n_seg + 5), the simulated interval starting at t = 0."""
+        k = self.settings.segments_per_stage
+        seg = (d_stage / k).repeat_interleave(k, dim=-1)
+        gaps = torch.cat([d_outer[:, :2], seg, d_outer[:, 2:]], -1)
+        return spline.durations_to_knots(gaps)
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, x: torch.Tensor) -> Evaluation:
+        """All residual families and cost terms at x (B, n_var)."""
+        s = self.settings
+        ctrl, d_stage, d_outer = self.unpack(x)
+        knots = self.knots(d_stage, d_outer)
+        t, _ = spline.segment_sample_times(knots, s.samples_per_segment, include_end=True)
+        q, qd, qdd = spline.evaluate(ctrl, knots, t, self.sample_segment)
+        kin = forward_kinematics(self.skel, q, qd, qdd)
+        w = igf_wrench(self.skel.segment_mass, kin.com_pos, kin.com_acc, self.gravity)
+        m = self.skel.segment_mass[:, None, :, None]
+        com = (m * kin.com_pos).sum(2) / m.sum(2)
+        pts = kin.point_pos
+        res = {}
+        fam = set(s.families)
+        if "zmp" in fam:
+            res["zmp"] = C.zmp_in_bos(w.zmp, pts, self.bos_edges, self.bos_mask)
+        if "fca" in fam:
+            res["fca"] = C.foot_collision(pts, self.skel.point_names)
+        if "joint_limits" in fam:
+            res["joint_limits"] = C.joint_limits(q, self.skel.dof_lower.to(q), self.skel.dof_upper.to(q))
+        if "toe_target" in fam:
+            res["toe_target"] = C.toe_target(pts[:, 0, self.lt1], pts[:, -1, self.lt1],
+                                             self.x_init, self.x_final)
+        if "static_velocity" in fam:
+            res["static_velocity"] = C.static_ends(qd[:, [0, -1]])
+        if "static_acceleration" in fam:
+            res["static_acceleration"] = C.static_ends(qdd[:, [0, -1]])
+        if "yaw" in fam:
+            res["yaw"] = C.yaw_moment(w.yaw, self.y_max)
+        if "friction" in fam:
+            res["friction"] = C.friction(w.tangential, w.normal, self.mu, self.weight)
+        if "contact_slip" in fam:
+            res["contact_slip"] = C.contact_slip(kin.point_vel, self.contact)
+        if "contact_height" in fam:
+            res["contact_height"] = C.contact_height(pts, self.contact)
+        if "swing_clearance" in fam:
+            res["swing_clearance"] = C.swing_clearance(pts, self.contact)
+        if "duration" in fam:
+            res["duration"] = self.d_min[:, None] - d_stage
+        res = {k: v.flatten(1) for k, v in res.items()}
+
+        # cost, Eq. 25: sum over segments of f(s_p) * d_seg / n_samp; the final instant has weight 0
+        k = s.segments_per_stage
+        seg_d = (d_stage / k).repeat_interleave(k, dim=-1)                     # (B, n_seg)
+        wts = (seg_d / s.samples_per_segment).repeat_interleave(s.samples_per_segment, -1)
+        wts = torch.cat([wts, torch.zeros_like(wts[:, :1])], -1)               # (B, N)
+        f_utp, tilt = trunk_tilt(kin.frame_pos[:, :, self.pelvis_frame],
+                                 kin.frame_pos[:, :, self.sp3_frame], self.gravity)
+        cost = {"utp": (f_utp * wts).sum(-1),
+                "joint_acceleration": ((qdd ** 2).sum(-1) * wts).sum(-1),
+                "total_time": d_stage.sum(-1)}
+        return Evaluation(t, q, qd, qdd, kin, w.zmp, com, w.yaw, res, cost, d_stage, tilt, wts)
+
+    def weighted_cost(self, ev: Evaluation) -> torch.Tensor:
+        """(B,) the cost the solver minimises: sum of weighted terms."""
+        return sum(w * ev.cost[k] for k, w in self.settings.cost_weights.items() if w != 0)
+
+    def violations(self, ev: Evaluation) -> dict:
+        """{family: (B,) max violation in the family's unit} (positive part for inequalities)."""
+        out = {}
+        for k, r in ev.residuals.items():
+            v = r.abs() if C.FAMILIES[k].kind == "eq" else r.clamp(min=0)
+            out[k] = v.max(-1).values if v.shape[-1] else torch.zeros_like(r[:, 0])
+        return out
+
+    def select(self, index) -> GaitProblem:
+        """The sub-problem of variants `index` (list of ints)."""
+        index = list(index)
+        sub = GaitProblem(self.skel.select(index), self.plan, self.gravity[index],
+                          self.x_init[index], self.x_final[index], self.mu[index],
+                          self.d_min[index], self.y_max[index], self.settings)
+        return sub

@@ -1,0 +1,170 @@
+"""Batched forward kinematics with exact velocities and accelerations.
+
+The paper propagates 4x4 transforms and their first and second time
+derivatives DOF by DOF (Eqs. 19-23). The same quantities are computed here in
+the equivalent rotation / angular-velocity form, which is exact too: for a DOF
+with world axis a = R_parent @ axis and joint rate qd,
+
+    revolute:  R = R_parent Rot(axis, q),  w = w_parent + a qd,
+               dw = dw_parent + w_parent x a qd + a qdd
+    prismatic: the frame origin moves along a; w, dw unchanged.
+
+Origins follow rigid-body transport (v = v_p + w_p x r, acc = acc_p + dw_p x r
++ w_p x (w_p x r), plus the sliding terms for prismatic DOFs). Instead of one
+step per DOF, all DOFs at the same depth of the tree are processed together
+(about 14 steps for the 31 DOFs), which cuts the number of small tensor ops.
+No finite differences anywhere; everything is differentiable by autograd.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .skeleton import PRISMATIC, Skeleton
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Forward kinematics of B bodies at T instants, ground frame [m, s, rad].
+
+    frame_rot: (B, T, D, 3, 3) rotation of each DOF frame, R_GF (frame -> ground).
+    frame_pos, frame_vel, frame_acc: (B, T, D, 3) DOF frame origins and derivatives.
+    frame_omega, frame_alpha: (B, T, D, 3) angular velocity / acceleration.
+    joint_pos: (B, T, S, 3) joint centres (the origin of each segment's frame).
+    com_pos, com_vel, com_acc: (B, T, S, 3) segment COM and derivatives.
+    point_pos, point_vel, point_acc: (B, T, P, 3) foot contact points and derivatives.
+    """
+
+    frame_rot: torch.Tensor
+    frame_pos: torch.Tensor
+    frame_vel: torch.Tensor
+    frame_acc: torch.Tensor
+    frame_omega: torch.Tensor
+    frame_alpha: torch.Tensor
+    joint_pos: torch.Tensor
+    com_pos: torch.Tensor
+    com_vel: torch.Tensor
+    com_acc: torch.Tensor
+    point_pos: torch.Tensor
+    point_vel: torch.Tensor
+    point_acc: torch.Tensor
+
+
+def axis_angle_to_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula. axis: (..., 3) unit vectors; angle: (...) [rad] -> (..., 3, 3)."""
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*axis.shape[:-1], 3, 3)
+    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
+    eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
+    return eye + s * K + (1 - c) * (K @ K)
+
+
+def _cross(a, b):
+    return torch.linalg.cross(a, b, dim=-1)
+
+
+def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None = None,
+                       qdd: torch.Tensor | None = None) -> Kinematics:
+    """Frames, joint centres, segment COMs and foot points, with time derivatives.
+
+    Args:
+        skel: Skeleton with B bodies, or B=1 (broadcast over the batch of q).
+        q: (B, T, D) joint coordinates [rad, m], in the model's q order.
+        qd, qdd: (B, T, D) their first / second time derivatives (zeros if None).
+    Returns:
+        Kinematics with the shapes listed on the class.
+    """
+    if q.dim() != 3 or q.shape[-1] != skel.n_dof:
+        raise ValueError(f"q has shape {tuple(q.shape)}, expected (B, T, {skel.n_dof})")
+    B, T, D = q.shape
+    if skel.batch_size not in (1, B):
+        raise ValueError(f"skeleton has B={skel.batch_size} bodies but q has B={B}")
+    qd = torch.zeros_like(q) if qd is None else qd
+    qdd = torch.zeros_like(q) if qdd is None else qdd
+    for nm, x in (("qd", qd), ("qdd", qdd)):
+        if x.shape != q.shape:
+            raise ValueError(f"{nm} has shape {tuple(x.shape)}, expected {tuple(q.shape)}")
+    opts = dict(dtype=q.dtype, device=q.device)
+    axis_all = skel.dof_axis.to(**opts)                       # (D, 3)
+    offset_all = skel.dof_offset.to(**opts)[:, None]          # (B|1, 1, D, 3)
+    ptype = skel.dof_type.to(q.device)
+
+    # per level outputs, in level order
+    Rs, ps, vs, accs, ws, dws = [], [], [], [], [], []
+    index_in_level = torch.empty(D, dtype=torch.long)
+    level_of = torch.empty(D, dtype=torch.long)
+    for k, lv in enumerate(skel.dof_levels):
+        lv_cpu = lv.cpu()
+        index_in_level[lv_cpu] = torch.arange(len(lv_cpu))
+        level_of[lv_cpu] = k
+    for k, lv in enumerate(skel.dof_levels):
+        lv = lv.to(q.device)
+        n = lv.numel()
+        axis = axis_all[lv]                                   # (n, 3)
+        off = offset_all[:, :, lv]                            # (B|1, 1, n, 3)
+        qk, qdk, qddk = q[..., lv], qd[..., lv], qdd[..., lv]  # (B, T, n)
+        prism = (ptype[lv] == PRISMATIC)                      # (n,)
+        if k == 0:
+            # children of the ground: parent frame is the identity at rest
+            Rp = torch.eye(3, **opts).expand(B, T, n, 3, 3)
+            pp = vp = ap = wp = dwp = torch.zeros(B, T, n, 3, **opts)
+        else:
+            idx = index_in_level[skel.dof_parent[lv.cpu()].cpu()].to(q.device)
+            Rp, pp, vp, ap = (x.index_select(2, idx) for x in (Rs[-1], ps[-1], vs[-1], accs[-1]))
+            wp, dwp = (x.index_select(2, idx) for x in (ws[-1], dws[-1]))
+        a_w = (Rp @ axis[:, :, None])[..., 0]                 # (B, T, n, 3) world axis
+        pm = prism.to(q.dtype)
+        rm = 1 - pm
+        # lever from the parent origin: offset, plus the slide for prismatic DOFs
+        r = (Rp @ off[..., None])[..., 0] + a_w * (pm * qk)[..., None]
+        p = pp + r
+        wxr = _cross(wp, r)
+        v = vp + wxr + a_w * (pm * qdk)[..., None]
+        acc = (ap + _cross(dwp, r) + _cross(wp, wxr)
+               + (2 * _cross(wp, a_w) * qdk[..., None] + a_w * qddk[..., None]) * pm[:, None])
+        R = Rp @ axis_angle_to_matrix(axis, rm * qk)
+        w = wp + a_w * (rm * qdk)[..., None]
+        dw = dwp + (_cross(wp, a_w) * qdk[..., None] + a_w * qddk[..., None]) * rm[:, None]
+        Rs.append(R)
+        ps.append(p)
+        vs.append(v)
+        accs.append(acc)
+        ws.append(w)
+        dws.append(dw)
+
+    # back to DOF order
+    order = torch.cat([lv.cpu() for lv in skel.dof_levels])
+    inv = torch.empty(D, dtype=torch.long)
+    inv[order] = torch.arange(D)
+    inv = inv.to(q.device)
+    frame_rot = torch.cat(Rs, 2).index_select(2, inv)
+    frame_pos, frame_vel, frame_acc, frame_omega, frame_alpha = (
+        torch.cat(x, 2).index_select(2, inv) for x in (ps, vs, accs, ws, dws))
+
+    def attached(frames: torch.Tensor, local: torch.Tensor):
+        # points rigidly attached to DOF frames `frames` (n,) at local coordinates (B|1, n, 3)
+        frames = frames.to(q.device)
+        R = frame_rot.index_select(2, frames)
+        r = (R @ local.to(**opts)[:, None, :, :, None])[..., 0]
+        w, dw = frame_omega.index_select(2, frames), frame_alpha.index_select(2, frames)
+        wxr = _cross(w, r)
+        pos = frame_pos.index_select(2, frames) + r
+        vel = frame_vel.index_select(2, frames) + wxr
+        acc = frame_acc.index_select(2, frames) + _cross(dw, r) + _cross(w, wxr)
+        return pos, vel, acc
+
+    com_pos, com_vel, com_acc = attached(skel.segment_frame, skel.segment_com)
+    point_pos, point_vel, point_acc = attached(skel.point_frame, skel.point_local)
+    joint_pos = frame_pos.index_select(2, skel.segment_frame.to(q.device))
+    return Kinematics(frame_rot, frame_pos, frame_vel, frame_acc, frame_omega, frame_alpha,
+                      joint_pos, com_pos, com_vel, com_acc, point_pos, point_vel, point_acc)
+
+
+def whole_body_com(skel: Skeleton, kin: Kinematics) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whole-body COM position and acceleration, each (B, T, 3) [m, m/s^2]."""
+    m = skel.segment_mass.to(kin.com_pos)[:, None, :, None]  # (B|1, 1, S, 1)
+    M = m.sum(2)
+    return (m * kin.com_pos).sum(2) / M, (m * kin.com_acc).sum(2) / M
