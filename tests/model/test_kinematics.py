@@ -170,7 +170,7 @@ def fd_setup(skel):
         kin = forward_kinematics(body, q, qd, qdd)
         com, com_acc = whole_body_com(body, kin)
         T = len(T_SAMPLES)
-        split = lambda x: (x[:, :T], x[:, T:2 * T], x[:, 2 * T:])  # noqa: E731
+        split = lambda x, T=T: (x[:, :T], x[:, T:2 * T], x[:, 2 * T:])  # noqa: E731
         out[h_name] = (h, kin, split, (com, com_acc))
     return body, out
 
@@ -239,6 +239,38 @@ def test_whole_body_com_acceleration(fd_setup):
     # it is the mass-weighted mean of the segment values
     m = body.segment_mass[:, None, :, None]
     torch.testing.assert_close(com, (m * kin.com_pos).sum(2) / m.sum(2), rtol=1e-14, atol=1e-15)
+
+
+def test_prismatic_dof_on_a_moving_parent(kim_dict):
+    """The paper's model has prismatic DOFs only at the root (no Coriolis term there); a model
+    with a sliding knee and elbow exercises the sliding terms v += a qd, acc += 2 w x a qd + a qdd."""
+    from torchgait.model.skeleton import skeleton_from_dict
+
+    for s in kim_dict["segments"]:
+        for spec in s["joint"]["dofs"]:
+            if spec["q"] in (14, 20):
+                spec.update(type="prismatic", axis=[0.3, 0, 1], limits=[-0.3, 0.3])
+                spec.pop("limits_deg", None)
+    slide = skeleton_from_dict(kim_dict)
+    assert slide.dof_type[14] == 1 and slide.dof_type[20] == 1
+    traj = Trajectory(B=2, seed=13)
+    for h, order in ((1e-5, 1), (1e-4, 2)):
+        ts = torch.cat([T_SAMPLES - h, T_SAMPLES, T_SAMPLES + h])
+        kin = forward_kinematics(slide, *traj(ts))
+        T = len(T_SAMPLES)
+        for pos, vel, acc in (("point_pos", "point_vel", "point_acc"),
+                              ("frame_pos", "frame_vel", "frame_acc"),
+                              ("com_pos", "com_vel", "com_acc")):
+            xm, x0, xp = (getattr(kin, pos)[:, i * T:(i + 1) * T] for i in range(3))
+            if order == 1:
+                v0 = getattr(kin, vel)[:, T:2 * T]
+                assert _rel(v0, (xp - xm) / (2 * h)) < 1e-6, vel
+            else:
+                a0 = getattr(kin, acc)[:, T:2 * T]
+                assert _rel(a0, (xp - 2 * x0 + xm) / h ** 2) < 1e-5, acc
+        # a sliding joint does not rotate its frame
+        torch.testing.assert_close(kin.frame_omega[:, :, 14], kin.frame_omega[:, :, 13],
+                                   rtol=0, atol=0)
 
 
 def test_zero_rates_give_zero_derivatives(skel):

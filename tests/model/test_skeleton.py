@@ -104,7 +104,7 @@ def test_mass_table_groups(skel):
             for side in ("l", "r"):
                 got = sum(mass[i] for i in idx if skel.segment_side[i] == side)
                 assert abs(got - kg) < 1e-9, (group, side)
-    trunk = sum(m for m, g in zip(mass, skel.segment_group) if g == "trunk")
+    trunk = sum(m for m, g in zip(mass, skel.segment_group, strict=True) if g == "trunk")
     assert abs(trunk - 35.0) < 1e-9
     thigh_l = mass[skel.segment_index("thigh_l")]
     thigh_r = mass[skel.segment_index("thigh_r")]
@@ -112,7 +112,7 @@ def test_mass_table_groups(skel):
 
 
 def test_sides(skel):
-    for name, side in zip(skel.segment_names, skel.segment_side):
+    for name, side in zip(skel.segment_names, skel.segment_side, strict=True):
         expected = "l" if name.endswith("_l") else "r" if name.endswith("_r") else ""
         assert side == expected, name
 
