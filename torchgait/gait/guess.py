@@ -120,12 +120,14 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.3, ss_duration: f
             u = ((tt[:, sel] - T_stage[:, g:g + 1]) / d_stage[:, g:g + 1]).clamp(0, 1)
             a, b = hold[f][g], hold[f][g + 1]
             bx[:, sel] = a[:, None] + (b - a)[:, None] * _minjerk(u)
-            rolls_next = g + 1 < G and swing_of(stages[g + 1], f)
+            rear = (s == "LDS" and f == "R") or (s == "RDS" and f == "L")
             if swing_of(s, f):
                 bz[:, sel] = lift * torch.sin(math.pi * u) ** 2
                 ph[:, sel] = heel_pitch * (1 - _minjerk(u))
-            elif s.endswith("DS") and rolls_next:
-                ph[:, sel] = heel_pitch * _minjerk(u)
+            elif rear:
+                # the rear foot of a double support stands on its ball and toes (Table 1):
+                # its heel rises, from the start if the walk starts here
+                ph[:, sel] = heel_pitch * (_minjerk(u) if g > 0 else torch.ones_like(u))
         c, sn = torch.cos(ph), torch.sin(ph)
         lx, lz = -toe_off[:, 0:1], -toe_off[:, 2:3]   # ankle relative to the ball, foot flat
         ankle[f] = torch.stack([bx + lx * c + lz * sn, ankle_y[f][:, None].expand(B, M),
@@ -150,10 +152,19 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.3, ss_duration: f
     wp_y.append(ymid)
     wp_t, wp_x, wp_y = (torch.stack(v, -1) for v in (wp_t, wp_x, wp_y))
     px, py = _hermite(tt, wp_t, wp_x), _hermite(tt, wp_t, wp_y)
-    # height: the stance knee is bent by about 20 deg; in double support the rear heel lifts
+    # height: as high as both supporting legs reach with the knee slightly bent (so the
+    # pelvis bobs: lower in double support), never above a comfortable stance height
     leg = thigh + shank
-    reach = torch.sqrt((0.985 * leg) ** 2 - (0.3 * step) ** 2)
-    pz = (ankle_h + reach - hip_off["l"][:, 2])[:, None].expand(B, M)
+    pz = (ankle_h + 0.985 * leg - hip_off["l"][:, 2])[:, None].expand(B, M).clone()
+    for f, s_ in (("L", "l"), ("R", "r")):
+        support = torch.ones(M, dtype=torch.bool, device=sk.device)
+        for g, st in enumerate(stages):
+            if swing_of(st, f):
+                support &= stage_of != g
+        dxy2 = (ankle[f][..., 0] - px) ** 2 + (ankle[f][..., 1] - py - hip_off[s_][:, 1:2]) ** 2
+        z_f = ankle[f][..., 2] + torch.sqrt(((0.975 * leg[:, None]) ** 2 - dxy2).clamp(min=1e-4)) \
+            - hip_off[s_][:, 2:3]
+        pz = torch.where(support[None], torch.minimum(pz, z_f), pz)
 
     q = torch.zeros(B, M, D, **opts)
     q[..., di("pelvis_tx")], q[..., di("pelvis_ty")], q[..., di("pelvis_tz")] = px, py, pz

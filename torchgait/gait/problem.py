@@ -38,6 +38,13 @@ class ProblemSettings:
     cost_weights: {term: weight}, terms from COST_TERMS; the paper uses UTP alone.
     tolerances: {family: tol} overrides of constraints.FAMILIES tolerances.
     families: the constraint families imposed (default: all).
+    static_ends: "exact" shares the first three and the last three control points of every
+        coordinate, which makes qd = qdd = 0 at both ends hold by construction (for a cubic
+        B-spline at the start of its first regular segment, qd = qdd = 0 iff the first three
+        control points are equal); "constraint" keeps them free and imposes Eq. 32 by penalty.
+    dof_scale: "lever" optimises control points multiplied by a typical lever arm of each
+        coordinate (about how far 1 rad of it moves the body's points, in m), so that a unit
+        step means a similar displacement for every coordinate; "none" uses raw units.
     """
 
     segments_per_stage: int = 3
@@ -45,6 +52,8 @@ class ProblemSettings:
     cost_weights: dict = field(default_factory=lambda: {"utp": 1.0})
     tolerances: dict = field(default_factory=dict)
     families: tuple = tuple(C.FAMILIES)
+    static_ends: str = "exact"
+    dof_scale: str = "lever"
 
     def __post_init__(self):
         for k in ("segments_per_stage", "samples_per_segment"):
@@ -56,6 +65,10 @@ class ProblemSettings:
                 raise ValueError(f"cost_weights.{k}: unknown cost term; allowed {list(COST_TERMS)}")
             if not w >= 0:
                 raise ValueError(f"cost_weights.{k} = {w!r}: must be >= 0")
+        if self.static_ends not in ("exact", "constraint"):
+            raise ValueError(f"static_ends = {self.static_ends!r}: allowed 'exact' or 'constraint'")
+        if self.dof_scale not in ("lever", "none"):
+            raise ValueError(f"dof_scale = {self.dof_scale!r}: allowed 'lever' or 'none'")
         for k in list(self.tolerances) + list(self.families):
             if k not in C.FAMILIES:
                 raise ValueError(f"unknown constraint family {k!r}; allowed {list(C.FAMILIES)}")
@@ -87,6 +100,36 @@ class Evaluation:
     stage_durations: torch.Tensor
     tilt: torch.Tensor
     weights: torch.Tensor
+
+
+def _lever_arms(skel: Skeleton) -> torch.Tensor:
+    """(D,) typical displacement [m] of the body's points per unit of each coordinate.
+
+    For a revolute DOF: the mean distance from its joint centre to the points of the
+    segments it moves (COMs and foot points), at the neutral posture of body 0; 1 for
+    prismatic DOFs. Only used to scale the optimisation variables.
+    """
+    q = torch.zeros(1, 1, skel.n_dof, dtype=skel.dtype, device=skel.device)
+    from ..model.kinematics import forward_kinematics as fk
+    kin = fk(skel.select([0]), q)
+    pos = torch.cat([kin.com_pos[0, 0], kin.point_pos[0, 0]])          # (S + P, 3)
+    frame = torch.cat([skel.segment_frame, skel.point_frame]).tolist()
+    parent = skel.dof_parent.tolist()
+    out = []
+    for d in range(skel.n_dof):
+        if int(skel.dof_type[d]) != 0:
+            out.append(1.0)
+            continue
+        moved = []
+        for i, f in enumerate(frame):
+            j = f
+            while j != -1 and j != d:
+                j = parent[j]
+            if j == d:
+                moved.append(i)
+        r = (pos[moved] - kin.frame_pos[0, 0, d]).norm(dim=-1)
+        out.append(max(float(r.mean()), 0.05))
+    return torch.tensor(out, dtype=skel.dtype)
 
 
 def softplus_inv(y: torch.Tensor) -> torch.Tensor:
@@ -136,7 +179,12 @@ class GaitProblem:
         self.n_seg = self.G * k
         self.n_ctrl = self.n_seg + 3
         self.D = self.skel.n_dof
-        self.n_var = self.D * self.n_ctrl + self.G + 4
+        # free control points per coordinate: with exact static ends the first and last three
+        # are one variable each
+        self.n_free = self.n_ctrl - 4 if self.settings.static_ends == "exact" else self.n_ctrl
+        self.n_var = self.D * self.n_free + self.G + 4
+        self.lever = _lever_arms(self.skel).to(**opts) if self.settings.dof_scale == "lever" \
+            else torch.ones(self.D, **opts)
         # sample structure: stage index of every sample (the final instant is in the last stage)
         seg = torch.arange(self.n_seg).repeat_interleave(ns)
         self.sample_segment = torch.cat([seg, seg.new_tensor([self.n_seg - 1])]).to(skel.device)
@@ -158,12 +206,19 @@ class GaitProblem:
         k = self.settings.segments_per_stage
         z_s = softplus_inv(stage_durations - self.d_min[:, None])
         z_o = softplus_inv(outer_durations - self.d_min[:, None] / k)
-        return torch.cat([ctrl.flatten(1), z_s, z_o], -1)
+        if self.settings.static_ends == "exact":
+            ctrl = torch.cat([ctrl[..., :3].mean(-1, keepdim=True), ctrl[..., 3:-3],
+                              ctrl[..., -3:].mean(-1, keepdim=True)], -1)
+        free = ctrl * self.lever[:, None]
+        return torch.cat([free.flatten(1), z_s, z_o], -1)
 
     def unpack(self, x: torch.Tensor):
         """x (B, n_var) -> ctrl (B, D, n_ctrl), stage durations (B, G), outer gaps (B, 4)."""
-        nc = self.D * self.n_ctrl
-        ctrl = x[:, :nc].reshape(-1, self.D, self.n_ctrl)
+        nc = self.D * self.n_free
+        ctrl = x[:, :nc].reshape(-1, self.D, self.n_free) / self.lever[:, None]
+        if self.settings.static_ends == "exact":
+            ctrl = torch.cat([ctrl[..., :1].expand(-1, -1, 3), ctrl[..., 1:-1],
+                              ctrl[..., -1:].expand(-1, -1, 3)], -1)
         k = self.settings.segments_per_stage
         d_stage = self.d_min[:, None] + F.softplus(x[:, nc:nc + self.G])
         d_outer = self.d_min[:, None] / k + F.softplus(x[:, nc + self.G:])

@@ -1,0 +1,286 @@
+"""Quadratic-penalty / augmented-Lagrangian continuation around the batched L-BFGS.
+
+The paper aggregates every constraint into one equality (Eq. 26) for SNOPT. Here
+the same residuals enter a merit function per variant:
+
+    L_b(x) = cost_b(x) / cost_scale + sum_i phi(r_i / tol_i; lambda_bi, rho_b)
+
+with each residual divided by its family's tolerance (so one weight schedule
+serves metres, m/s, N m and radians alike) and
+    equality:    phi = lambda r + rho/2 r^2
+    inequality:  phi = (max(0, lambda + rho r)^2 - lambda^2) / (2 rho)      (PHR)
+The pure quadratic penalty is the same with lambda = 0. Each variant runs its own
+inner L-BFGS until it stalls; then, for that variant only, the multipliers are
+updated (augmented Lagrangian) and rho grows if the violation did not shrink
+enough; its L-BFGS memory is reset because its objective changed. A variant
+stops as `converged` when every family meets its tolerance at the end of an inner
+solve, `infeasible` when rho passes rho_max, `max_iter` when its iteration or
+evaluation budget runs out, `diverged` when its merit turns non-finite.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from ..gait import constraints as C
+from .lbfgs import History, armijo_search
+
+STATUSES = ("converged", "max_iter", "diverged", "infeasible")
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Settings of the continuation and of the inner L-BFGS.
+
+    method: "al" (augmented Lagrangian, PHR multipliers) or "penalty" (quadratic penalty).
+    rho_init, rho_growth, rho_max: penalty weight schedule (per variant).
+    feas_reduction: rho grows unless the worst violation fell below this fraction of the last.
+    max_outer: multiplier / weight updates per variant. max_inner: L-BFGS iterations per update.
+    max_iter, max_evals: total L-BFGS iterations / objective evaluations per variant.
+    history: L-BFGS memory. first_step: infinity-norm of the first step after a reset.
+    inner_ftol: an inner solve stops after 3 iterations whose relative decrease is below this.
+    inner_gtol: an inner solve stops when |grad L|_inf <= inner_gtol * (1 + |L|).
+    cost_scale: the cost is divided by this (the paper's costs are 1e-4 .. 1e-2).
+    """
+
+    method: str = "al"
+    rho_init: float = 10.0
+    rho_growth: float = 10.0
+    rho_max: float = 1e9
+    feas_reduction: float = 0.25
+    max_outer: int = 30
+    max_inner: int = 300
+    max_iter: int = 3000
+    max_evals: int = 6000
+    history: int = 30
+    first_step: float = 1e-2
+    inner_ftol: float = 1e-9
+    inner_gtol: float = 1e-7
+    cost_scale: float = 1e-3
+
+    def __post_init__(self):
+        if self.method not in ("al", "penalty"):
+            raise ValueError(f"method = {self.method!r}: allowed 'al' or 'penalty'")
+        for k in ("rho_init", "rho_growth", "rho_max", "cost_scale", "first_step"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"{k} = {getattr(self, k)!r}: must be > 0")
+
+
+@dataclass
+class SolveResult:
+    """Per-variant outcome of a batched solve (B variants).
+
+    x: (B, n) final design vectors. status: B strings from STATUSES. iterations, evaluations,
+    outer: (B,) long. rho: (B,) final weights. violation: {family: (B,)} max violation in the
+    family's unit at the samples. cost: (B,) weighted cost. wall_time: s for the whole batch.
+    log: one dict per iteration (worst normalised violation, running count, ...).
+    """
+
+    x: torch.Tensor
+    status: list
+    iterations: torch.Tensor
+    evaluations: torch.Tensor
+    outer: torch.Tensor
+    rho: torch.Tensor
+    violation: dict
+    cost: torch.Tensor
+    wall_time: float
+    log: list = field(default_factory=list)
+
+
+class _Merit:
+    """Evaluates L_b and its gradient for a subset of variants, nothing shared between rows."""
+
+    def __init__(self, problem, settings: SolverSettings):
+        self.problem, self.s = problem, settings
+        self._subs = {}
+        self.names = None
+
+    def _layout(self, ev):
+        names = list(ev.residuals)
+        p = self.problem
+        tol = torch.cat([torch.full((ev.residuals[k].shape[1],), p.settings.tol(k))
+                         for k in names]).to(ev.t)
+        eq = torch.cat([torch.full((ev.residuals[k].shape[1],), C.FAMILIES[k].kind == "eq")
+                        for k in names]).to(ev.t.device)
+        fam = torch.cat([torch.full((ev.residuals[k].shape[1],), i) for i, k in enumerate(names)])
+        self.names, self.tol, self.eq, self.fam = names, tol, eq, fam.to(ev.t.device)
+
+    def sub(self, idx: tuple):
+        if len(idx) == self.problem.B:
+            return self.problem
+        if idx not in self._subs:
+            if len(self._subs) > 64:
+                self._subs.clear()
+            self._subs[idx] = self.problem.select(list(idx))
+        return self._subs[idx]
+
+    def residuals(self, ev) -> torch.Tensor:
+        """(B, R) residuals divided by their tolerances."""
+        if self.names is None:
+            self._layout(ev)
+        return torch.cat([ev.residuals[k] for k in self.names], 1) / self.tol
+
+    def normalized_violation(self, r: torch.Tensor) -> torch.Tensor:
+        """(B, R) normalised residuals -> (B,) worst violation / tolerance."""
+        v = torch.where(self.eq, r.abs(), r.clamp(min=0))
+        return v.max(-1).values
+
+    def merit(self, sub, ev, r, lam, rho):
+        """(B,) merit of the rows of sub-problem `sub`."""
+        s = self.s
+        cost = sub.weighted_cost(ev) / s.cost_scale
+        rho_ = rho[:, None]
+        if s.method == "penalty":
+            lam = torch.zeros_like(r)
+        eq = self.eq
+        pen_eq = lam * r + 0.5 * rho_ * r * r
+        pen_in = (torch.clamp(lam + rho_ * r, min=0) ** 2 - lam * lam) / (2 * rho_)
+        return cost + torch.where(eq, pen_eq, pen_in).sum(-1)
+
+    def __call__(self, x, mask, lam, rho):
+        """f (B,), g (B, n) for rows where mask; NaN elsewhere."""
+        B, n = x.shape
+        idx = tuple(int(i) for i in mask.nonzero().flatten())
+        f = torch.full((B,), math.nan, dtype=x.dtype, device=x.device)
+        g = torch.zeros(B, n, dtype=x.dtype, device=x.device)
+        if not idx:
+            return f, g
+        sub = self.sub(idx)
+        ii = torch.tensor(idx, device=x.device)
+        xs = x[ii].detach().requires_grad_(True)
+        with torch.enable_grad():
+            ev = sub.evaluate(xs)
+            r = self.residuals(ev)
+            L = self.merit(sub, ev, r, lam[ii], rho[ii])
+            (gs,) = torch.autograd.grad(L.sum(), xs)
+        f[ii] = L.detach()
+        g[ii] = gs
+        return f, g
+
+    def violation_at(self, x, mask):
+        """(B,) worst normalised violation and (B, R) residuals at rows where mask."""
+        idx = tuple(int(i) for i in mask.nonzero().flatten())
+        ii = torch.tensor(idx, device=x.device)
+        with torch.no_grad():
+            ev = self.sub(idx).evaluate(x[ii])
+            r = self.residuals(ev)
+        return self.normalized_violation(r), r, ii
+
+
+def solve_batch(problem, x0: torch.Tensor, settings: SolverSettings | None = None,
+                progress=None) -> SolveResult:
+    """Minimise every variant's merit from x0 (B, n); returns per-variant results.
+
+    progress: optional callable(dict) called once per iteration with the iteration number,
+    the number of running variants, the worst normalised violation, median rho.
+    """
+    s = settings or SolverSettings()
+    t_start = time.perf_counter()
+    B, n = x0.shape
+    opts = dict(dtype=x0.dtype, device=x0.device)
+    merit = _Merit(problem, s)
+    all_rows = torch.ones(B, dtype=torch.bool, device=x0.device)
+    x = x0.detach().clone()
+    viol, r0, _ = merit.violation_at(x, all_rows)
+    R = r0.shape[1]
+    lam = torch.zeros(B, R, **opts)
+    rho = torch.full((B,), s.rho_init, **opts)
+    f, g = merit(x, all_rows, lam, rho)
+    hist = History.empty(B, n, s.history, **opts)
+    status = ["running"] * B
+    running = torch.isfinite(f).clone()
+    for b in (~running).nonzero().flatten().tolist():
+        status[b] = "diverged"
+    iters = torch.zeros(B, dtype=torch.long, device=x0.device)
+    evals = torch.ones(B, dtype=torch.long, device=x0.device)
+    inner = torch.zeros_like(iters)
+    outer = torch.zeros_like(iters)
+    stall = torch.zeros_like(iters)
+    v_prev = viol.clone()
+    log = []
+    while bool(running.any()):
+        gamma0 = s.first_step / g.abs().max(-1).values.clamp(min=1e-300)
+        d = hist.direction(g, gamma0)
+        bad_dir = running & ~((g * d).sum(-1) < 0)
+        if bool(bad_dir.any()):  # not a descent direction: drop the memory, use steepest descent
+            hist.reset(bad_dir)
+            d = torch.where(bad_dir[:, None], -gamma0[:, None] * g, d)
+        x_new, f_new, g_new, _, ok, ne = armijo_search(
+            lambda xt, m: merit(xt, m, lam, rho), x, f, g, d, running)
+        evals += ne
+        iters += running.long()
+        inner += running.long()
+        hist.push(x_new - x, g_new - g, ok)
+        rel = (f - f_new) / (1 + f.abs())
+        stall = torch.where(ok & (rel < s.inner_ftol), stall + 1, torch.where(ok, 0, stall))
+        had_memory = hist.valid.any(-1)
+        ls_fail = running & ~ok
+        hist.reset(ls_fail)
+        x, f, g = x_new, f_new, g_new
+        gnorm = g.abs().max(-1).values
+        inner_done = running & ((inner >= s.max_inner) | (stall >= 3)
+                                | (gnorm <= s.inner_gtol * (1 + f.abs()))
+                                | (ls_fail & ~had_memory))
+        # budgets
+        out_of_budget = running & ((iters >= s.max_iter) | (evals >= s.max_evals))
+        if bool((inner_done | out_of_budget).any()):
+            upd = inner_done | out_of_budget
+            v, r, ii = merit.violation_at(x, upd)
+            for j, b in enumerate(ii.tolist()):
+                vb = float(v[j])
+                if not math.isfinite(vb):
+                    status[b] = "diverged"
+                    running[b] = False
+                elif vb <= 1.0 and bool(inner_done[b]):
+                    status[b] = "converged"
+                    running[b] = False
+                elif bool(out_of_budget[b]):
+                    status[b] = "max_iter"
+                    running[b] = False
+                else:
+                    if s.method == "al":
+                        rb = r[j]
+                        lam[b] = torch.where(merit.eq, lam[b] + rho[b] * rb,
+                                             torch.clamp(lam[b] + rho[b] * rb, min=0))
+                    if vb > s.feas_reduction * float(v_prev[b]):
+                        rho[b] = rho[b] * s.rho_growth
+                    v_prev[b] = vb
+                    outer[b] += 1
+                    if float(rho[b]) > s.rho_max:
+                        status[b] = "infeasible"
+                        running[b] = False
+                    elif int(outer[b]) >= s.max_outer:
+                        status[b] = "max_iter"
+                        running[b] = False
+                viol[b] = vb
+            reset = upd & running
+            if bool(reset.any()):
+                hist.reset(reset)
+                inner[reset] = 0
+                stall[reset] = 0
+                f_r, g_r = merit(x, reset, lam, rho)
+                evals += reset.long()
+                f = torch.where(reset, f_r, f)
+                g = torch.where(reset[:, None], g_r, g)
+                bad = reset & ~torch.isfinite(f)
+                for b in bad.nonzero().flatten().tolist():
+                    status[b] = "diverged"
+                    running[b] = False
+        entry = {"iteration": int(iters.max()), "running": int(running.sum()),
+                 "worst_violation": float(viol.max()), "rho_median": float(rho.median()),
+                 "evaluations": int(evals.max())}
+        log.append(entry)
+        if progress is not None:
+            progress(entry)
+
+    with torch.no_grad():
+        ev = problem.evaluate(x)
+        vio = problem.violations(ev)
+        cost = problem.weighted_cost(ev)
+    return SolveResult(x, status, iters, evals, outer, rho, vio, cost,
+                       time.perf_counter() - t_start, log)
