@@ -1,4 +1,4 @@
-# The 31-DOF human of Kim et al. 2008 (J. Biomech. Eng. 130, 021002), as data.
+# The 31-DOF human of Kim et al. 2008 (J. Biomech. Eng. 130(3), 2008, doi:10.1115/1.2898730), as data.
 #
 # What the paper fixes: the lengths L0..L13 (cm), the mass table (82.8 kg), the
 # coordinate order q0..q31 (q0-q2 pelvis rotations, q3-q27 joint rotations,
@@ -45,7 +45,13 @@
 #    Method of Measuring and Recording" (1965) and Greene & Heckman, "The
 #    Clinical Measurement of Joint Motion" (AAOS 1994) for the limbs; White &
 #    Panjabi, "Clinical Biomechanics of the Spine" (2nd ed. 1990) for the spine,
-#    whose regional ranges are split over the joints that share them. Pelvis
+#    whose regional ranges are split over the joints that share them. Two limits
+#    are the weight-bearing ranges instead of the passive clinical ones, because
+#    the paper's contact sets demand them: ankle dorsiflexion 30 deg (the
+#    weight-bearing lunge range of healthy adults is 35-45 deg; the 20 deg
+#    open-chain value makes a 0.5 m step infeasible when the rear foot must
+#    stay flat until the front foot lands, as Table 1 requires) and knee
+#    hyperextension 5 deg (AAOS lists 0-10 deg). Pelvis
 #    rotations and translations get wide bounds (they are global coordinates).
 #  - reference_stature is not given in the paper; 1.75 m is assumed (it only
 #    sets what `stature` means when scaling).
@@ -151,7 +157,7 @@ segments:
       name: knee_r
       offset: [0, 0, -L9]
       dofs:
-        - {q: 14, name: knee_extension_r, type: revolute, axis: [0, -1, 0], limits_deg: [-140, 0]}
+        - {q: 14, name: knee_extension_r, type: revolute, axis: [0, -1, 0], limits_deg: [-140, 5]}
   - name: foot_r
     parent: shank_r
     group: foot_toes
@@ -161,7 +167,7 @@ segments:
       name: ankle_r
       offset: [0, 0, -L10]
       dofs:
-        - {q: 15, name: ankle_plantarflexion_r, type: revolute, axis: [0, 1, 0], limits_deg: [-20, 50]}
+        - {q: 15, name: ankle_plantarflexion_r, type: revolute, axis: [0, 1, 0], limits_deg: [-30, 50]}
         - {q: 16, name: ankle_inversion_r, type: revolute, axis: [1, 0, 0], limits_deg: [-15, 35]}
   - name: toes_r
     parent: foot_r
@@ -215,7 +221,7 @@ segments:
       name: knee_l
       offset: [0, 0, -L9]
       dofs:
-        - {q: 24, name: knee_extension_l, type: revolute, axis: [0, -1, 0], limits_deg: [-140, 0]}
+        - {q: 24, name: knee_extension_l, type: revolute, axis: [0, -1, 0], limits_deg: [-140, 5]}
   - name: foot_l
     parent: shank_l
     group: foot_toes
@@ -225,7 +231,7 @@ segments:
       name: ankle_l
       offset: [0, 0, -L10]
       dofs:
-        - {q: 25, name: ankle_plantarflexion_l, type: revolute, axis: [0, 1, 0], limits_deg: [-20, 50]}
+        - {q: 25, name: ankle_plantarflexion_l, type: revolute, axis: [0, 1, 0], limits_deg: [-30, 50]}
         - {q: 26, name: ankle_inversion_l, type: revolute, axis: [-1, 0, 0], limits_deg: [-15, 35]}
   - name: toes_l
     parent: foot_l

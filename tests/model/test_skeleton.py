@@ -357,18 +357,16 @@ def test_yaml_that_is_not_a_mapping(tmp_path, text):
     assert str(path) in str(info.value)
 
 
-@pytest.mark.xfail(raises=UnicodeDecodeError, reason=(
-    "library bug: skeleton.py:250-252 load_skeleton only catches OSError around "
-    "path.read_text(); a binary (non-UTF-8) file raises UnicodeDecodeError instead of ModelError"))
 def test_binary_file(tmp_path):
     path = tmp_path / "model.yaml"
     path.write_bytes(bytes(range(256)))
     with pytest.raises(ModelError) as info:
         load_skeleton(path)
     assert str(path) in str(info.value)
+    assert "UTF-8" in str(info.value)
 
 
-# -- invalid content the loader's contract ("ModelError ... for any invalid content") misses
+# -- invalid content the loader's contract ("ModelError ... for any invalid content") covers
 
 def _joint_null(d):
     _seg(d, "thigh_l")["joint"] = None
@@ -390,62 +388,202 @@ def _length_unit_is_list(d):
     d["length_unit"] = ["cm"]
 
 
-_NON_MODEL_ERRORS = (TypeError, AttributeError, ValueError)
+def _parameters_is_list(d):
+    d["parameters"] = ["heel", 4.5]
 
 
-@pytest.mark.xfail(raises=_NON_MODEL_ERRORS, reason=(
-    "library bug: skeleton.py skeleton_from_dict does not type-check containers: "
-    "joint: null / a non-mapping dofs entry -> TypeError in _check_keys (lines 344, 356); "
-    "lengths as a list -> AttributeError (line 274); non-numeric mass_table value -> "
-    "plain ValueError from float() (line 463); length_unit as a list -> TypeError "
-    "(unhashable, line 270)"))
-@pytest.mark.parametrize("mutate", [_joint_null, _dof_entry_not_mapping, _lengths_is_list,
-                                    _mass_table_not_number, _length_unit_is_list],
-                         ids=lambda f: f.__name__[1:])
-def test_wrongly_typed_content_raises_model_error(kim_dict, mutate):
+def _mass_table_is_list(d):
+    d["mass_table"] = [35.0, 14.0]
+
+
+def _segment_entry_not_mapping(d):
+    d["segments"][3] = "thigh_l"
+
+
+def _foot_point_not_mapping(d):
+    d["foot_points"]["LH1"] = [0, 0, 0]
+
+
+def _limits_one_value(d):
+    _dof(d, 30)["limits"] = [0.3]
+
+
+def _limits_deg_scalar(d):
+    _dof(d, 21)["limits_deg"] = 45
+
+
+def _segment_name_is_list(d):
+    _seg(d, "thigh_l")["name"] = ["thigh_l"]
+
+
+def _dof_name_is_number(d):
+    _dof(d, 21)["name"] = 21
+
+
+def _reference_stature_text(d):
+    d["reference_stature"] = "tall"
+
+
+WRONGLY_TYPED = [
+    (_joint_null, ["thigh_l", "joint", "None", "mapping"]),
+    (_dof_entry_not_mapping, ["thigh_l", "dofs[0]", "21", "mapping"]),
+    (_lengths_is_list, ["lengths", "[5.63, 5.44]", "mapping"]),
+    (_mass_table_not_number, ["mass_table.trunk", "'thirty-five'"]),
+    (_length_unit_is_list, ["length_unit", "['cm']"]),
+    (_parameters_is_list, ["parameters", "['heel', 4.5]", "mapping"]),
+    (_mass_table_is_list, ["mass_table", "[35.0, 14.0]", "mapping"]),
+    (_segment_entry_not_mapping, ["segments[3]", "'thigh_l'", "mapping"]),
+    (_foot_point_not_mapping, ["foot_points.LH1", "[0, 0, 0]", "mapping"]),
+    (_limits_one_value, ["limits", "[0.3]", "[min, max]"]),
+    (_limits_deg_scalar, ["limits_deg", "45", "[min, max]"]),
+    (_segment_name_is_list, ["name", "['thigh_l']", "string"]),
+    (_dof_name_is_number, ["dofs[0].name", "21", "string"]),
+    (_reference_stature_text, ["reference_stature", "'tall'"]),
+]
+
+
+@pytest.mark.parametrize("mutate, fragments", WRONGLY_TYPED,
+                         ids=[f.__name__[1:] for f, _ in WRONGLY_TYPED])
+def test_wrongly_typed_content_raises_model_error(kim_dict, mutate, fragments):
     mutate(kim_dict)
-    with pytest.raises(ModelError):  # any other exception propagates (and is the xfail)
+    with pytest.raises(ModelError) as info:  # any other exception fails the test
         skeleton_from_dict(kim_dict)
+    msg = str(info.value)
+    for frag in fragments:
+        assert frag in msg, f"{frag!r} not in {msg!r}"
 
 
-@pytest.mark.xfail(raises=pytest.fail.Exception, reason=(
-    "library bug: configs/models/kim2008.yaml line 60 says the mass_table is 'checked against "
-    "the segments', but skeleton_from_dict (skeleton.py:463) only copies it; a segment mass "
-    "contradicting the table (thigh_l 9.0 vs thigh 8.0) loads without error"))
+def test_wrongly_typed_file_names_path(tmp_path, kim_dict):
+    _joint_null(kim_dict)
+    path = tmp_path / "bad_model.yaml"
+    path.write_text(yaml.safe_dump(kim_dict))
+    with pytest.raises(ModelError) as info:
+        load_skeleton(path)
+    assert str(path) in str(info.value) and "joint" in str(info.value)
+
+
 def test_mass_table_mismatch_rejected(kim_dict):
     _seg(kim_dict, "thigh_l")["mass"] = 9.0
-    with pytest.raises(ModelError, match="thigh"):
+    with pytest.raises(ModelError) as info:
         skeleton_from_dict(kim_dict)
+    msg = str(info.value)
+    for frag in ("mass_table.thigh", "8.0", "'l'", "thigh_l", "9.0"):
+        assert frag in msg, f"{frag!r} not in {msg!r}"
 
 
-@pytest.mark.xfail(raises=pytest.fail.Exception, reason=(
-    "library bug: skeleton.py:217 _eval_expr turns division by zero into math.inf, and no "
-    "offset / com / position is checked for finiteness, so 'L7/0' gives an infinite joint "
-    "offset instead of a ModelError"))
+def test_mass_table_midline_group_mismatch_rejected(kim_dict):
+    _seg(kim_dict, "thorax")["mass"] = 20.0  # trunk = 7.285 + 7.285 + 20.0 = 34.57, table 35
+    with pytest.raises(ModelError) as info:
+        skeleton_from_dict(kim_dict)
+    msg = str(info.value)
+    for frag in ("mass_table.trunk", "35.0", "thorax", "34.57"):
+        assert frag in msg, f"{frag!r} not in {msg!r}"
+
+
+def test_mass_table_group_without_segments_rejected(kim_dict):
+    kim_dict["mass_table"]["head"] = 5.0
+    with pytest.raises(ModelError) as info:
+        skeleton_from_dict(kim_dict)
+    msg = str(info.value)
+    for frag in ("mass_table.head", "5.0", "no segment", "0 kg"):
+        assert frag in msg, f"{frag!r} not in {msg!r}"
+
+
+def test_mass_table_within_tolerance_and_optional(kim_dict):
+    # 1e-6 relative: a rounding-level difference passes
+    _seg(kim_dict, "thorax")["mass"] = 20.43 + 1e-6
+    assert skeleton_from_dict(copy.deepcopy(kim_dict)).n_dof == 31
+    # no mass_table: nothing to check against
+    _seg(kim_dict, "thigh_l")["mass"] = 9.0
+    del kim_dict["mass_table"]
+    s = skeleton_from_dict(kim_dict)
+    assert s.mass_table == {}
+    assert s.segment_mass[0, s.segment_index("thigh_l")].item() == 9.0
+
+
 def test_non_finite_offset_rejected(kim_dict):
     _seg(kim_dict, "thigh_l")["joint"]["offset"] = [0, "L7/0", "-L8"]
-    with pytest.raises(ModelError, match="offset"):
+    with pytest.raises(ModelError, match="offset") as info:
         skeleton_from_dict(kim_dict)
+    assert "division by zero" in str(info.value) and "L7/0" in str(info.value)
 
 
-@pytest.mark.xfail(raises=pytest.fail.Exception, reason=(
-    "library gap: skeleton.py skeleton_from_dict checks segment and joint names for "
-    "duplicates but not DOF names; two DOFs named 'hip_abduction_l' load and "
-    "Skeleton.dof_index silently returns the first"))
+def _offset_inf(d):
+    _seg(d, "thigh_l")["joint"]["offset"] = [0, math.inf, "-L8"]
+
+
+def _length_nan(d):
+    d["lengths"]["L9"] = math.nan
+
+
+def _parameter_inf(d):
+    d["parameters"]["heel"] = "1e308*L11"
+
+
+def _com_nan(d):
+    _seg(d, "thigh_l")["com"] = [0, 0, math.nan]
+
+
+def _axis_inf(d):
+    _dof(d, 21)["axis"] = [math.inf, 0, 0]
+
+
+def _limit_neg_inf(d):
+    _dof(d, 21)["limits_deg"] = [-math.inf, 45]
+
+
+def _foot_point_inf(d):
+    d["foot_points"]["RT1"]["position"] = ["L13", "w_toe/(L1-L1)", 0]
+
+
+def _mass_inf(d):
+    _seg(d, "thigh_l")["mass"] = math.inf
+
+
+NON_FINITE = [
+    (_offset_inf, ["thigh_l", "offset[1]", "inf"]),
+    (_length_nan, ["lengths.L9", "nan"]),
+    (_parameter_inf, ["parameters.heel", "1e308*L11", "finite"]),
+    (_com_nan, ["thigh_l", "com[2]", "nan"]),
+    (_axis_inf, ["axis[0]", "inf"]),
+    (_limit_neg_inf, ["limits_deg[0]", "-inf"]),
+    (_foot_point_inf, ["foot_points.RT1.position[1]", "w_toe/(L1-L1)", "division by zero"]),
+    (_mass_inf, ["thigh_l", "mass", "inf"]),
+]
+
+
+@pytest.mark.parametrize("mutate, fragments", NON_FINITE, ids=[f.__name__[1:] for f, _ in NON_FINITE])
+def test_non_finite_numbers_rejected(kim_dict, mutate, fragments):
+    mutate(kim_dict)
+    with pytest.raises(ModelError) as info:
+        skeleton_from_dict(kim_dict)
+    msg = str(info.value)
+    for frag in fragments:
+        assert frag in msg, f"{frag!r} not in {msg!r}"
+
+
+def test_yaml_inf_in_file_rejected(tmp_path):
+    text = default_model_path().read_text().replace("L7: 8.52", "L7: .inf")
+    assert ".inf" in text
+    path = tmp_path / "inf.yaml"
+    path.write_text(text)
+    with pytest.raises(ModelError) as info:
+        load_skeleton(path)
+    assert str(path) in str(info.value) and "lengths.L7" in str(info.value)
+
+
 def test_duplicate_dof_name_rejected(kim_dict):
     _dof(kim_dict, 22)["name"] = "hip_abduction_l"
-    with pytest.raises(ModelError, match="hip_abduction_l"):
+    with pytest.raises(ModelError, match="hip_abduction_l") as info:
         skeleton_from_dict(kim_dict)
+    assert "duplicate DOF name" in str(info.value)
 
 
-@pytest.mark.xfail(raises=AssertionError, reason=(
-    "library bug (message): skeleton.py:383-384 reports a 'limits_deg' entry with min > max "
-    "as '...dofs[k].limits = [...]', naming a key ('limits') the file does not contain"))
 def test_limits_deg_message_names_limits_deg(kim_dict):
     _limits_min_gt_max(kim_dict)
     with pytest.raises(ModelError) as info:
         skeleton_from_dict(kim_dict)
-    assert "limits_deg" in str(info.value)
+    assert "limits_deg = [45, -30]" in str(info.value)
 
 
 # --------------------------------------------------------------------------- Skeleton methods

@@ -134,22 +134,19 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.3, ss_duration: f
                                 bz - lx * sn + lz * c], -1)
         pitch[f] = ph
 
-    # pelvis waypoints: mid-feet at rest at start and end; during single support it passes
-    # over the stance foot, from its ankle to its ball
+    # pelvis waypoints: above the middle of the two footholds at every stage boundary (both
+    # feet are down there), and at mid single support swayed over the stance foot
     ymid = 0.5 * (ankle_y["L"] + ankle_y["R"])
     mid = lambda g: 0.5 * (hold["L"][g] + hold["R"][g]) - toe_off[:, 0]  # noqa: E731
     wp_t, wp_x, wp_y = [T_stage[:, 0]], [mid(0)], [ymid]
     for g, s in enumerate(stages):
         if s.endswith("SS"):
-            f = s[0]
-            ax = hold[f][g] - toe_off[:, 0]
-            sway = 0.8 * (ankle_y[f] - ymid)
-            wp_t += [T_stage[:, g], T_stage[:, g + 1]]
-            wp_x += [ax - 0.02, ax + 0.6 * toe_off[:, 0]]
-            wp_y += [ymid + sway, ymid + sway]
-    wp_t.append(T_stage[:, -1])
-    wp_x.append(mid(G))
-    wp_y.append(ymid)
+            wp_t.append(0.5 * (T_stage[:, g] + T_stage[:, g + 1]))
+            wp_x.append(0.5 * (mid(g) + mid(g + 1)))
+            wp_y.append(ymid + 0.8 * (ankle_y[s[0]] - ymid))
+        wp_t.append(T_stage[:, g + 1])
+        wp_x.append(mid(g + 1))
+        wp_y.append(ymid)
     wp_t, wp_x, wp_y = (torch.stack(v, -1) for v in (wp_t, wp_x, wp_y))
     px, py = _hermite(tt, wp_t, wp_x), _hermite(tt, wp_t, wp_y)
     # height: as high as both supporting legs reach with the knee slightly bent (so the

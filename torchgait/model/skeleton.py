@@ -185,24 +185,45 @@ def default_model_path() -> Path:
     return Path(__file__).resolve().parents[1] / "data" / "kim2008.yaml"
 
 
+def _to_float(value, expr, where: str) -> float:
+    try:
+        return float(value)
+    except OverflowError:  # an integer literal too large for a float
+        raise ModelError(f"{where} = {expr!r}: number too large") from None
+
+
 def _eval_expr(expr, names: dict[str, float], where: str) -> float:
-    """Evaluate a number or a small arithmetic expression of named lengths ("-0.5*L11")."""
+    """Evaluate a number or a small arithmetic expression of named lengths ("-0.5*L11").
+
+    The result must be finite: inf / nan (YAML .inf, overflow, inf - inf) would only
+    surface later as NaN kinematics.
+    """
     if isinstance(expr, bool):
         raise ModelError(f"{where} = {expr!r}: expected a number or an expression of lengths")
     if isinstance(expr, (int, float)):
-        return float(expr)
-    if not isinstance(expr, str):
+        value = _to_float(expr, expr, where)
+    elif isinstance(expr, str):
+        value = _eval_str(expr, names, where)
+    else:
         raise ModelError(f"{where} = {expr!r}: expected a number or an expression of lengths")
+    if not math.isfinite(value):
+        raise ModelError(f"{where} = {expr!r}: not a finite number ({value})")
+    return value
+
+
+def _eval_str(expr: str, names: dict[str, float], where: str) -> float:
     try:
         tree = ast.parse(expr, mode="eval")
-    except SyntaxError:
+    except (SyntaxError, ValueError, RecursionError, MemoryError):  # ValueError: NUL in the text
         raise ModelError(f"{where} = {expr!r}: not a valid expression") from None
 
     def ev(node):
         if isinstance(node, ast.Expression):
             return ev(node.body)
-        if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)):
-            return float(node.value)
+        # bool is an int subclass: "True*L7" is not a length
+        if (isinstance(node, ast.Constant) and isinstance(node.value, (int, float))
+                and not isinstance(node.value, bool)):
+            return _to_float(node.value, expr, where)
         if isinstance(node, ast.Name):
             if node.id not in names:
                 raise ModelError(f"{where} = {expr!r}: unknown name {node.id!r}; "
@@ -213,11 +234,21 @@ def _eval_expr(expr, names: dict[str, float], where: str) -> float:
             return -v if isinstance(node.op, ast.USub) else v
         if isinstance(node, ast.BinOp) and isinstance(node.op, (ast.Add, ast.Sub, ast.Mult, ast.Div)):
             a, b = ev(node.left), ev(node.right)
-            return {ast.Add: a + b, ast.Sub: a - b, ast.Mult: a * b,
-                    ast.Div: a / b if b != 0 else math.inf}[type(node.op)]
+            if isinstance(node.op, ast.Add):
+                return a + b
+            if isinstance(node.op, ast.Sub):
+                return a - b
+            if isinstance(node.op, ast.Mult):
+                return a * b
+            if b == 0:
+                raise ModelError(f"{where} = {expr!r}: division by zero")
+            return a / b
         raise ModelError(f"{where} = {expr!r}: only numbers, lengths and + - * / are allowed")
 
-    return ev(tree)
+    try:
+        return ev(tree)
+    except RecursionError:  # absurdly nested text
+        raise ModelError(f"{where} = {expr!r}: expression nested too deeply") from None
 
 
 def _vec3(value, names, where, unit=1.0) -> list[float]:
@@ -226,16 +257,31 @@ def _vec3(value, names, where, unit=1.0) -> list[float]:
     return [_eval_expr(v, names, f"{where}[{i}]") * unit for i, v in enumerate(value)]
 
 
+def _mapping(value, where: str, optional: bool = False) -> dict:
+    """`value` if it is a mapping; an optional section may also be null (empty)."""
+    if optional and value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ModelError(f"{where} = {value!r}: expected a mapping")
+    return value
+
+
+def _name(value, where: str) -> str:
+    # names end up in tuples and lookups; a list or number there is a typo, not a name
+    if not isinstance(value, str) or not value:
+        raise ModelError(f"{where} = {value!r}: expected a non-empty string")
+    return value
+
+
 def _require(d: dict, key: str, where: str):
-    if not isinstance(d, dict):
-        raise ModelError(f"{where} = {d!r}: expected a mapping")
+    _mapping(d, where)
     if key not in d:
         raise ModelError(f"{where}: missing key {key!r}")
     return d[key]
 
 
 def _check_keys(d: dict, allowed: set[str], where: str):
-    extra = set(d) - allowed
+    extra = set(_mapping(d, where)) - allowed
     if extra:
         raise ModelError(f"{where}: unknown key(s) {sorted(extra)}; allowed: {sorted(allowed)}")
 
@@ -247,9 +293,14 @@ def load_skeleton(path=None, *, dtype=torch.float64, device=None) -> Skeleton:
     """
     path = Path(path) if path is not None else default_model_path()
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")  # YAML files are UTF-8, whatever the locale
     except OSError as e:
         raise ModelError(f"model file {str(path)!r} cannot be read: {e.strerror}") from None
+    except UnicodeDecodeError as e:  # a binary file, or another encoding
+        raise ModelError(f"model file {str(path)!r} is not UTF-8 text: byte {e.object[e.start]:#04x} "
+                         f"at offset {e.start}") from None
+    except ValueError as e:  # a NUL byte in the path
+        raise ModelError(f"model file {str(path)!r} cannot be read: {e}") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
@@ -267,23 +318,37 @@ def skeleton_from_dict(data: dict, *, dtype=torch.float64, device=None) -> Skele
     _check_keys(data, {"name", "length_unit", "reference_stature", "lengths", "parameters",
                        "mass_table", "segments", "foot_points", "description"}, "top level")
     unit_name = data.get("length_unit", "m")
-    if unit_name not in _UNIT:
+    if not isinstance(unit_name, str) or unit_name not in _UNIT:  # a list is unhashable
         raise ModelError(f"length_unit = {unit_name!r}: allowed {sorted(_UNIT)}")
     unit = _UNIT[unit_name]
+    stature = data.get("reference_stature", 1.75)
+    if isinstance(stature, bool) or not isinstance(stature, (int, float)) \
+            or not math.isfinite(stature) or not stature > 0:
+        raise ModelError(f"reference_stature = {stature!r}: expected a finite number > 0 m")
     names: dict[str, float] = {}
-    for k, v in (data.get("lengths") or {}).items():
-        names[k] = _eval_expr(v, names, f"lengths.{k}")
-        if names[k] <= 0:
-            raise ModelError(f"lengths.{k} = {v!r}: must be > 0")
-    for k, v in (data.get("parameters") or {}).items():
-        names[k] = _eval_expr(v, names, f"parameters.{k}")
+    for section in ("lengths", "parameters"):
+        for k, v in _mapping(data.get(section), section, optional=True).items():
+            # a key that is not an identifier can never be referenced by an expression
+            if not isinstance(k, str) or not k.isidentifier():
+                raise ModelError(f"{section}: key {k!r} is not a valid name")
+            names[k] = _eval_expr(v, names, f"{section}.{k}")
+            if section == "lengths" and names[k] <= 0:
+                raise ModelError(f"lengths.{k} = {v!r}: must be > 0")
+    mass_table = {}
+    for k, v in _mapping(data.get("mass_table"), "mass_table", optional=True).items():
+        if not isinstance(k, str):
+            raise ModelError(f"mass_table: key {k!r} is not a group name")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                or not v > 0:
+            raise ModelError(f"mass_table.{k} = {v!r}: expected a finite number > 0 kg")
+        mass_table[k] = float(v)
 
     segs = _require(data, "segments", "top level")
     if not isinstance(segs, list) or not segs:
         raise ModelError(f"segments = {segs!r}: expected a non-empty list")
     seg_names = []
     for i, s in enumerate(segs):
-        nm = _require(s, "name", f"segments[{i}]")
+        nm = _name(_require(s, "name", f"segments[{i}]"), f"segments[{i}].name")
         if nm in seg_names:
             raise ModelError(f"segments[{i}].name = {nm!r}: duplicate segment name")
         seg_names.append(nm)
@@ -325,6 +390,7 @@ def skeleton_from_dict(data: dict, *, dtype=torch.float64, device=None) -> Skele
     seg_parent = [-1 if seg_parent[i] == -1 else order.index(seg_parent[i]) for i in order]
 
     dof_info: dict[int, dict] = {}
+    dof_names: dict[str, int] = {}  # name -> q, for the duplicate check
     seg_frame, joint_names, masses, coms, groups, sides = [], [], [], [], [], []
     for i, s in enumerate(segs):
         where = f"segment {seg_names[i]!r}"
@@ -333,7 +399,7 @@ def skeleton_from_dict(data: dict, *, dtype=torch.float64, device=None) -> Skele
             raise ModelError(f"{where}.mass = {s['mass']!r}: must be a finite number > 0 kg")
         masses.append(m)
         coms.append(_vec3(_require(s, "com", where), names, f"{where}.com", unit))
-        groups.append(str(s.get("group", seg_names[i])))
+        groups.append(_name(s.get("group", seg_names[i]), f"{where}.group"))
         side = s.get("side")
         if side is None:
             side = "l" if seg_names[i].endswith("_l") else "r" if seg_names[i].endswith("_r") else ""
@@ -342,7 +408,7 @@ def skeleton_from_dict(data: dict, *, dtype=torch.float64, device=None) -> Skele
         sides.append(side)
         joint = _require(s, "joint", where)
         _check_keys(joint, {"name", "offset", "dofs"}, f"{where}.joint")
-        jname = _require(joint, "name", f"{where}.joint")
+        jname = _name(_require(joint, "name", f"{where}.joint"), f"{where}.joint.name")
         if jname in joint_names:
             raise ModelError(f"{where}.joint.name = {jname!r}: duplicate joint name")
         joint_names.append(jname)
@@ -368,25 +434,29 @@ def skeleton_from_dict(data: dict, *, dtype=torch.float64, device=None) -> Skele
             if not norm > 1e-9:
                 raise ModelError(f"{dw}.axis = {dspec['axis']!r}: zero-length axis")
             axis = [a / norm for a in axis]
-            if "limits_deg" in dspec:
-                lim = dspec["limits_deg"]
-                lo_hi = [_eval_expr(v, names, f"{dw}.limits_deg[{j}]") * math.pi / 180
-                         for j, v in enumerate(lim)] if isinstance(lim, list) and len(lim) == 2 else None
-            elif "limits" in dspec:
-                lim = dspec["limits"]
-                lo_hi = [_eval_expr(v, names, f"{dw}.limits[{j}]")
-                         for j, v in enumerate(lim)] if isinstance(lim, list) and len(lim) == 2 else None
-            else:
+            # messages name the key the file actually uses
+            lim_key = "limits_deg" if "limits_deg" in dspec else "limits" if "limits" in dspec else None
+            if lim_key is None:
                 raise ModelError(f"{dw}: missing key 'limits_deg' (or 'limits' in rad / m)")
-            if lo_hi is None:
-                raise ModelError(f"{dw}.limits = {lim!r}: expected [min, max]")
+            lim = dspec[lim_key]
+            if not isinstance(lim, list) or len(lim) != 2:
+                raise ModelError(f"{dw}.{lim_key} = {lim!r}: expected [min, max]")
+            scale = math.pi / 180 if lim_key == "limits_deg" else 1.0
+            lo_hi = [_eval_expr(v, names, f"{dw}.{lim_key}[{j}]") * scale for j, v in enumerate(lim)]
             if lo_hi[0] > lo_hi[1]:
-                raise ModelError(f"{dw}.limits = {lim!r}: min > max")
-            dof_info[qi] = dict(name=str(dspec.get("name", f"q{qi}")), type=typ, axis=axis,
+                raise ModelError(f"{dw}.{lim_key} = {lim!r}: min > max")
+            dname = _name(dspec.get("name", f"q{qi}"), f"{dw}.name")
+            if dname in dof_names:  # Skeleton.dof_index would silently pick the first
+                raise ModelError(f"{dw}.name = {dname!r}: duplicate DOF name "
+                                 f"(also q{dof_names[dname]})")
+            dof_names[dname] = qi
+            dof_info[qi] = dict(name=dname, type=typ, axis=axis,
                                 offset=offset if k == 0 else [0.0, 0.0, 0.0],
                                 limits=lo_hi, segment=i, parent=prev, first=(k == 0))
             prev = qi
         seg_frame.append(prev)
+
+    _check_mass_table(mass_table, seg_names, groups, sides, masses)
 
     missing = sorted(set(range(N_DOF)) - set(dof_info))
     if missing or len(dof_info) != N_DOF:
@@ -426,6 +496,7 @@ def skeleton_from_dict(data: dict, *, dtype=torch.float64, device=None) -> Skele
     pt_seg, pt_local = [], []
     for n in FOOT_POINT_NAMES:
         spec = fp[n]
+        _check_keys(spec, {"segment", "position"}, f"foot_points.{n}")
         seg = _require(spec, "segment", f"foot_points.{n}")
         if seg not in seg_names:
             raise ModelError(f"foot_points.{n}.segment = {seg!r}: unknown segment")
@@ -459,6 +530,30 @@ def skeleton_from_dict(data: dict, *, dtype=torch.float64, device=None) -> Skele
         point_frame=torch.tensor([seg_frame[s] for s in pt_seg], **dev_long),
         point_segment=torch.tensor(pt_seg, **dev_long),
         point_local=torch.tensor([pt_local], **f),
-        reference_stature=float(data.get("reference_stature", 1.75)),
-        mass_table={str(k): float(v) for k, v in (data.get("mass_table") or {}).items()},
+        reference_stature=float(stature),
+        mass_table=mass_table,
     )
+
+
+def _check_mass_table(table: dict[str, float], seg_names, groups, sides, masses):
+    """The segment masses must reproduce the mass table (per side for limb groups)."""
+    for group, kg in table.items():
+        idx = [i for i, g in enumerate(groups) if g == group]
+        where = f"mass_table.{group} = {kg!r}"
+        if not idx:
+            raise ModelError(f"{where}: no segment has group {group!r} (sum found 0 kg)")
+        group_sides = {sides[i] for i in idx}
+        if group_sides == {""}:
+            parts = {"": idx}
+        elif "" in group_sides:  # per side or whole body: the table value cannot mean both
+            raise ModelError(f"{where}: group mixes midline segments "
+                             f"{[seg_names[i] for i in idx if not sides[i]]} with sided ones "
+                             f"{[seg_names[i] for i in idx if sides[i]]}")
+        else:  # limb group: the table gives one side, both sides must match it
+            parts = {side: [i for i in idx if sides[i] == side] for side in ("l", "r")}
+        for side, members in parts.items():
+            got = math.fsum(masses[i] for i in members)
+            if not abs(got - kg) <= 1e-6 * kg:
+                what = f"side {side!r} segments" if side else "segments"
+                raise ModelError(f"{where}: {what} {[seg_names[i] for i in members]} "
+                                 f"sum to {got!r} kg")

@@ -49,8 +49,13 @@ class History:
         self.valid = torch.where(ok[:, None], torch.cat([self.valid[:, 1:], ok[:, None]], 1), self.valid)
         return ok
 
-    def direction(self, g: torch.Tensor, gamma0: torch.Tensor) -> torch.Tensor:
-        """Two-loop recursion: -H g for each variant. g: (B, n); gamma0: (B,) scaling with no history."""
+    def direction(self, g: torch.Tensor, gamma0: torch.Tensor,
+                  dinv: torch.Tensor | None = None) -> torch.Tensor:
+        """Two-loop recursion: -H g for each variant.
+
+        g: (B, n); gamma0: (B,) scaling with no history; dinv: optional (B, n) diagonal
+        preconditioner, the initial inverse Hessian H0 = gamma * diag(dinv).
+        """
         q = g.clone()
         m = self.S.shape[1]
         vmask = self.valid.to(g.dtype)
@@ -61,9 +66,10 @@ class History:
             alpha.append(a)
         alpha = alpha[::-1]
         s_new, y_new = self.S[:, -1], self.Y[:, -1]
-        gamma = (s_new * y_new).sum(-1) / (y_new * y_new).sum(-1).clamp(min=1e-300)
+        dv = torch.ones_like(g) if dinv is None else dinv
+        gamma = (s_new * y_new).sum(-1) / (y_new * y_new * dv).sum(-1).clamp(min=1e-300)
         gamma = torch.where(self.valid[:, -1], gamma, gamma0)
-        r = gamma[:, None] * q
+        r = gamma[:, None] * dv * q
         for i in range(m):
             b = self.rho[:, i] * (self.Y[:, i] * r).sum(-1) * vmask[:, i]
             r = r + self.S[:, i] * (alpha[i] - b)[:, None]

@@ -45,6 +45,9 @@ class SolverSettings:
     inner_ftol: an inner solve stops after 3 iterations whose relative decrease is below this.
     inner_gtol: an inner solve stops when |grad L|_inf <= inner_gtol * (1 + |L|).
     cost_scale: the cost is divided by this (the paper's costs are 1e-4 .. 1e-2).
+    precondition: scale L-BFGS's initial inverse Hessian by the inverse diagonal of the
+        penalty's Gauss-Newton Hessian rho J^T J (estimated per variant with `probes` random
+        +-1 probes of the active residuals, refreshed at every multiplier / weight update).
     """
 
     method: str = "al"
@@ -61,6 +64,8 @@ class SolverSettings:
     inner_ftol: float = 1e-9
     inner_gtol: float = 1e-7
     cost_scale: float = 1e-3
+    precondition: bool = True
+    probes: int = 8
 
     def __post_init__(self):
         if self.method not in ("al", "penalty"):
@@ -162,6 +167,35 @@ class _Merit:
         g[ii] = gs
         return f, g
 
+    def gn_diagonal(self, x, mask, lam, rho, probes: int):
+        """(B, n) estimate of diag(rho J^T J) over the active residuals, rows where mask.
+
+        Hutchinson-style: for u with iid +-1 entries, E[(J^T u)_j^2] = sum_i J_ij^2.
+        """
+        B, n = x.shape
+        out = torch.ones(B, n, dtype=x.dtype, device=x.device)
+        idx = tuple(int(i) for i in mask.nonzero().flatten())
+        if not idx:
+            return out
+        ii = torch.tensor(idx, device=x.device)
+        xs = x[ii].detach().requires_grad_(True)
+        with torch.enable_grad():
+            sub = self.sub(idx)
+            ev = sub.evaluate(xs)
+            r = self.residuals(ev)
+            active = self.eq | (lam[ii] + rho[ii, None] * r > 0)
+            rw = r * active.to(r.dtype) * rho[ii, None].sqrt()
+            acc = torch.zeros_like(xs)
+            gen = torch.Generator(device="cpu").manual_seed(0)
+            for k in range(probes):
+                u = (torch.randint(0, 2, rw.shape, generator=gen) * 2 - 1).to(rw)
+                (gk,) = torch.autograd.grad((rw * u).sum(), xs, retain_graph=k < probes - 1)
+                acc = acc + gk * gk
+        d = acc / probes
+        d = d + 1e-6 * d.max(-1, keepdim=True).values + 1e-300
+        out[ii] = d
+        return out
+
     def violation_at(self, x, mask):
         """(B,) worst normalised violation and (B, R) residuals at rows where mask."""
         idx = tuple(int(i) for i in mask.nonzero().flatten())
@@ -192,6 +226,7 @@ def solve_batch(problem, x0: torch.Tensor, settings: SolverSettings | None = Non
     rho = torch.full((B,), s.rho_init, **opts)
     f, g = merit(x, all_rows, lam, rho)
     hist = History.empty(B, n, s.history, **opts)
+    dinv = (1.0 / merit.gn_diagonal(x, all_rows, lam, rho, s.probes)) if s.precondition else None
     status = ["running"] * B
     running = torch.isfinite(f).clone()
     for b in (~running).nonzero().flatten().tolist():
@@ -204,12 +239,13 @@ def solve_batch(problem, x0: torch.Tensor, settings: SolverSettings | None = Non
     v_prev = viol.clone()
     log = []
     while bool(running.any()):
-        gamma0 = s.first_step / g.abs().max(-1).values.clamp(min=1e-300)
-        d = hist.direction(g, gamma0)
+        pg = g if dinv is None else g * dinv
+        gamma0 = s.first_step / pg.abs().max(-1).values.clamp(min=1e-300)
+        d = hist.direction(g, gamma0, dinv)
         bad_dir = running & ~((g * d).sum(-1) < 0)
         if bool(bad_dir.any()):  # not a descent direction: drop the memory, use steepest descent
             hist.reset(bad_dir)
-            d = torch.where(bad_dir[:, None], -gamma0[:, None] * g, d)
+            d = torch.where(bad_dir[:, None], -gamma0[:, None] * pg, d)
         x_new, f_new, g_new, _, ok, ne = armijo_search(
             lambda xt, m: merit(xt, m, lam, rho), x, f, g, d, running)
         evals += ne
@@ -263,6 +299,9 @@ def solve_batch(problem, x0: torch.Tensor, settings: SolverSettings | None = Non
                 hist.reset(reset)
                 inner[reset] = 0
                 stall[reset] = 0
+                if dinv is not None:
+                    dinv = torch.where(reset[:, None],
+                                       1.0 / merit.gn_diagonal(x, reset, lam, rho, s.probes), dinv)
                 f_r, g_r = merit(x, reset, lam, rho)
                 evals += reset.long()
                 f = torch.where(reset, f_r, f)

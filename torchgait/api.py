@@ -1,0 +1,164 @@
+"""From a validated config to a solved batch and its files.
+
+config (RunConfig) -> variants -> GaitProblem (B variants) -> solve_batch -> Solution
+Solution -> results.npz, summary.json per variant (export/results.py); USD and plots
+are written by the CLI from the results files only.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import RunConfig, Variant, expand_variants
+from .dynamics import slope_gravity
+from .gait.guess import initial_guess
+from .gait.problem import GaitProblem, ProblemSettings
+from .gait.stepping import make_plan, walk_stages
+from .model.anthropometry import Anthropometry, scale_skeleton
+from .model.skeleton import load_skeleton
+from .solve.penalty import SolveResult, SolverSettings, solve_batch
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def _check_same_structure(variants: list[Variant]) -> RunConfig:
+    base = variants[0].config
+    for v in variants[1:]:
+        c = v.config
+        for key in ("discretization", "solver", "cost"):
+            if getattr(c, key) != getattr(base, key):
+                raise ValueError(f"variant {v.name!r}: {key} differs from {variants[0].name!r}; "
+                                 "variants solved in one batch must share it")
+        if (c.plan.n_steps, c.plan.first_stance) != (base.plan.n_steps, base.plan.first_stance):
+            raise ValueError(f"variant {v.name!r}: the stage sequence differs from the batch's")
+        if c.model_path != base.model_path:
+            raise ValueError(f"variant {v.name!r}: model file differs from the batch's")
+    return base
+
+
+def problem_settings(cfg: RunConfig) -> ProblemSettings:
+    d = cfg.discretization
+    return ProblemSettings(segments_per_stage=d.segments_per_stage,
+                           samples_per_segment=d.samples_per_segment,
+                           cost_weights=cfg.cost.weights(), tolerances=dict(d.tolerances))
+
+
+def solver_settings(cfg: RunConfig) -> SolverSettings:
+    s = cfg.solver
+    return SolverSettings(method=s.method, rho_init=s.rho_init, rho_growth=s.rho_growth,
+                          rho_max=s.rho_max, max_outer=s.max_outer, max_inner=s.max_inner,
+                          max_iter=s.max_iter, max_evals=s.max_evals, history=s.history)
+
+
+def build_problem(variants: list[Variant], *, device=None, dtype=None) -> GaitProblem:
+    """One GaitProblem for variants that share a stage sequence and discretisation."""
+    base = _check_same_structure(variants)
+    dtype = dtype or _DTYPES[base.run.dtype]
+    device = torch.device(device or base.run.device)
+    skel0 = load_skeleton(base.model_path, dtype=dtype, device=device)
+    bodies = [Anthropometry(stature=v.config.model.anthropometry.stature,
+                            body_mass=v.config.model.anthropometry.body_mass,
+                            length_factors=dict(v.config.model.anthropometry.length_factors),
+                            mass_factors=dict(v.config.model.anthropometry.mass_factors))
+              for v in variants]
+    skel = scale_skeleton(skel0, bodies)
+    plan = make_plan(walk_stages(base.plan.n_steps, base.plan.first_stance))
+    opts = dict(dtype=dtype, device=device)
+    g = torch.cat([slope_gravity(v.config.surface.slope, slope_unit=v.config.surface.slope_unit,
+                                 **opts) for v in variants])
+    vec = lambda f: torch.tensor([f(v.config) for v in variants], **opts)  # noqa: E731
+    return GaitProblem(
+        skel, plan, g,
+        x_init=vec(lambda c: list(c.plan.start_toe)), x_final=vec(lambda c: list(c.plan.end_toe)),
+        mu=vec(lambda c: c.surface.friction), d_min=vec(lambda c: c.gait.d_min),
+        y_max=vec(lambda c: c.gait.y_max), settings=problem_settings(base))
+
+
+def warm_start_x(problem: GaitProblem, path) -> torch.Tensor:
+    """Design vector (1, n) from an earlier results.npz of the same structure."""
+    r = np.load(path, allow_pickle=False)
+    k = problem.settings.segments_per_stage
+    ctrl = torch.as_tensor(r["control_points"], dtype=problem.skel.dtype,
+                           device=problem.skel.device)[None]
+    gaps = torch.as_tensor(r["durations"], dtype=problem.skel.dtype, device=problem.skel.device)
+    if ctrl.shape[1:] != (problem.D, problem.n_ctrl) or gaps.numel() != problem.n_seg + 4:
+        raise ValueError(f"warm start {str(path)!r}: control points {tuple(ctrl.shape[1:])} and "
+                         f"{gaps.numel()} knot gaps do not match this problem's "
+                         f"({problem.D}, {problem.n_ctrl}) and {problem.n_seg + 4}")
+    stage = gaps[2:-2].reshape(problem.G, k).sum(-1)[None]
+    outer = torch.cat([gaps[:2], gaps[-2:]])[None]
+    return problem.pack(ctrl, stage, outer)
+
+
+@dataclass
+class Solution:
+    """A solved batch: the problem, the per-variant result, the variants' names and params."""
+
+    problem: GaitProblem
+    result: SolveResult
+    variants: list
+    x0: torch.Tensor
+    wall_time: float
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def names(self) -> list[str]:
+        return [v.name for v in self.variants]
+
+    def summary(self, b: int) -> dict:
+        """summary.json contents of variant b."""
+        import torchgait
+
+        P, R, v = self.problem, self.result, self.variants[b]
+        with torch.no_grad():
+            sub = P.select([b])
+            ev = sub.evaluate(R.x[b:b + 1])
+            viol = {k: float(a[0]) for k, a in sub.violations(ev).items()}
+            tilt_deg = float((ev.tilt[0] * ev.weights[0]).sum() / ev.weights[0].sum()) * 180 / np.pi
+        out = {
+            "name": v.name,
+            "params": v.params,
+            "status": R.status[b],
+            "cost": float(ev.cost["utp"][0]),
+            "cost_weighted": float(R.cost[b]),
+            "mean_trunk_tilt_deg": tilt_deg,
+            "total_time": float(ev.stage_durations[0].sum()),
+            "stage_names": list(P.plan.stages),
+            "stage_durations": ev.stage_durations[0].tolist(),
+            "max_violation": viol,
+            "tolerance": {k: P.settings.tol(k) for k in viol},
+            "iterations": int(R.iterations[b]),
+            "evaluations": int(R.evaluations[b]),
+            "outer_iterations": int(R.outer[b]),
+            "rho": float(R.rho[b]),
+            "wall_time_batch": self.wall_time,
+            "batch_size": P.B,
+            "versions": {"torchgait": torchgait.__version__, "torch": torch.__version__},
+        }
+        out.update(self.extra.get(b, {}))
+        return out
+
+
+def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress=None,
+                   x0: torch.Tensor | None = None) -> Solution:
+    """Build, guess (or warm start) and solve one batch of variants."""
+    t0 = time.perf_counter()
+    P = build_problem(variants, device=device, dtype=dtype)
+    base = variants[0].config
+    if x0 is None:
+        x0 = initial_guess(P)
+        ws = base.solver.warm_start
+        if ws is not None:
+            x0 = warm_start_x(P, ws).expand(P.B, -1).clone()
+    res = solve_batch(P, x0, solver_settings(base), progress=progress)
+    return Solution(P, res, list(variants), x0, time.perf_counter() - t0)
+
+
+def solve(config: RunConfig, **kw) -> Solution:
+    """Solve every variant of a config in one batch (see the CLI for batching by size)."""
+    return solve_variants(expand_variants(config), **kw)

@@ -1,0 +1,299 @@
+"""The `torchgait` command: solve, plot, export-usd, model.
+
+The CLI only wires a config to the solver and the exporters. Bad input (config,
+model or results files) ends with one message and exit code 2; a solve in which
+some variant did not converge ends with exit code 1 and says which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USAGE = 0, 1, 2
+
+
+def _err(msg: str) -> int:
+    print(f"torchgait: error: {msg}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+# --------------------------------------------------------------------------- model
+def cmd_model(args) -> int:
+    import torch
+
+    from .model import ModelError, forward_kinematics, load_skeleton
+
+    try:
+        sk = load_skeleton(args.model)
+    except ModelError as e:
+        return _err(str(e))
+    print(f"model {sk.name}: {sk.n_dof} DOFs, {len(sk.segment_names)} segments, "
+          f"total mass {float(sk.total_mass()[0]):.2f} kg, reference stature "
+          f"{sk.reference_stature:.2f} m, standing pelvis height {float(sk.standing_height()[0]):.3f} m")
+    print()
+    print(f"{'segment':<12} {'joint':<11} {'parent':<11} {'group':<13} {'mass kg':>8}  DOFs")
+    for s, name in enumerate(sk.segment_names):
+        p = int(sk.segment_parent[s])
+        dofs = [f"q{d} {sk.dof_names[d]}" for d in range(sk.n_dof) if int(sk.dof_segment[d]) == s]
+        print(f"{name:<12} {sk.joint_names[s]:<11} {sk.segment_names[p] if p >= 0 else '-':<11} "
+              f"{sk.segment_group[s]:<13} {float(sk.segment_mass[0, s]):>8.3f}  {', '.join(dofs)}")
+    print()
+    print(f"{'q':>3} {'DOF':<24} {'type':<9} {'axis':<16} {'min':>8} {'max':>8}")
+    for d, n in enumerate(sk.dof_names):
+        rev = int(sk.dof_type[d]) == 0
+        lo, hi = float(sk.dof_lower[d]), float(sk.dof_upper[d])
+        if rev:
+            lo, hi = lo * 57.29577951308232, hi * 57.29577951308232
+        ax = "(" + ", ".join(f"{a:+.0f}" for a in sk.dof_axis[d].tolist()) + ")"
+        print(f"{d:>3} {n:<24} {'revolute' if rev else 'prismatic':<9} {ax:<16} {lo:>8.1f} {hi:>8.1f}"
+              f" {'deg' if rev else 'm'}")
+    if args.png:
+        from .export.plots import draw_posture
+
+        q = torch.zeros(1, 1, sk.n_dof, dtype=sk.dtype)
+        q[..., sk.dof_index("pelvis_tz")] = sk.standing_height()
+        kin = forward_kinematics(sk, q)
+        draw_posture(kin.joint_pos[0, 0].numpy(), sk.segment_parent.numpy(),
+                     kin.point_pos[0, 0].numpy(), args.png,
+                     title=f"{sk.name}: neutral posture ({float(sk.total_mass()[0]):.1f} kg)",
+                     joint_names=list(sk.joint_names), foot_point_names=list(sk.point_names),
+                     segment_com=kin.com_pos[0, 0].numpy())
+        print(f"\nneutral posture drawn to {args.png}")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- solve
+SUMMARY_COLUMNS = ("name", "status", "cost", "mean_trunk_tilt_deg", "total_time", "worst_family",
+                   "worst_violation_ratio", "iterations", "evaluations", "wall_time_batch")
+
+
+def _worst(summary: dict):
+    ratios = {k: v / summary["tolerance"][k] for k, v in summary["max_violation"].items()}
+    k = max(ratios, key=ratios.get)
+    return k, ratios[k]
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    from .export.results import atomic_write_text
+
+    buf = io.StringIO()
+    keys = list(SUMMARY_COLUMNS)
+    extra = sorted({k for r in rows for k in r.get("params", {})})
+    w = csv.writer(buf)
+    w.writerow(keys + extra)
+    for r in rows:
+        k, ratio = _worst(r)
+        flat = {**r, "worst_family": k, "worst_violation_ratio": ratio}
+        w.writerow([flat.get(c, "") for c in keys] + [r.get("params", {}).get(c, "") for c in extra])
+    atomic_write_text(path, buf.getvalue())
+
+
+def write_variant(sol, b: int, out_dir: Path, cfg) -> dict:
+    """results.npz, summary.json, USD and plots of variant b into out_dir/NAME/."""
+    from .export.results import dense_arrays, write_results_npz, write_summary_json
+
+    name = sol.names[b]
+    vdir = out_dir / name
+    arrays = dense_arrays(sol.problem, sol.result.x, b, rate_hz=cfg.output.rate_hz)
+    summary = sol.summary(b)
+    write_results_npz(vdir / "results.npz", arrays)
+    if cfg.output.usd != "none":
+        from .export.usd import export_usd
+
+        export_usd(arrays, vdir / f"gait.{cfg.output.usd}", name=name, params=summary["params"])
+    if cfg.output.plots:
+        from .export import plots
+
+        pdir = vdir / "plots"
+        plots.plot_zmp_plan(arrays, pdir / "zmp_plan.png")
+        plots.plot_zmp_time(arrays, pdir / "zmp_time.png")
+        plots.plot_durations(arrays, pdir / "durations.png", d_min=cfg.gait.d_min)
+        plots.plot_joint_angles(arrays, pdir / "joint_angles.png")
+        plots.plot_stick_strip(arrays, pdir / "stick_figures.png")
+        if cfg.output.gif:
+            plots.plot_gif(arrays, pdir / "walk.gif")
+    # summary last: its presence with status converged marks the variant done (resume)
+    write_summary_json(vdir / "summary.json", summary)
+    return summary
+
+
+def _done(out_dir: Path, name: str) -> dict | None:
+    import json
+
+    p = out_dir / name / "summary.json"
+    if not (p.exists() and (out_dir / name / "results.npz").exists()):
+        return None
+    try:
+        s = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+    return s if s.get("status") == "converged" else None
+
+
+def cmd_solve(args) -> int:
+    from .config import ConfigError, expand_variants, load_config, with_overrides
+
+    try:
+        cfg = load_config(args.config)
+        cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size)
+        variants = expand_variants(cfg)
+    except ConfigError as e:
+        return _err(str(e))
+    import torch
+
+    from .api import solve_variants
+    from .model import ModelError
+
+    if cfg.run.device.startswith("cuda") and not torch.cuda.is_available():
+        return _err(f"run.device = {cfg.run.device!r}: CUDA is not available on this machine "
+                    "(use --device cpu)")
+    out_dir = Path(args.out or Path("runs") / cfg.name)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows, todo = {}, []
+    for v in variants:
+        prev = None if args.overwrite else _done(out_dir, v.name)
+        if prev is not None:
+            rows[v.name] = prev
+        else:
+            todo.append(v)
+    if rows:
+        print(f"{len(rows)} variant(s) already converged in {out_dir}: skipped "
+              "(--overwrite solves them again)")
+    bs = cfg.run.batch_size
+    batches = [todo[i:i + bs] for i in range(0, len(todo), bs)]
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        tqdm = None
+    for k, batch in enumerate(batches):
+        bar = tqdm(total=batch[0].config.solver.max_iter, desc=f"batch {k + 1}/{len(batches)}",
+                   unit="it", file=sys.stderr, dynamic_ncols=True) if tqdm else None
+
+        def progress(e, bar=bar):
+            if bar is not None:
+                bar.n = e["iteration"]
+                bar.set_postfix(running=e["running"], worst=f"{e['worst_violation']:.2g}x tol",
+                                rho=f"{e['rho_median']:.0e}", refresh=False)
+                bar.refresh()
+
+        try:
+            sol = solve_variants(batch, progress=progress)
+        except (ModelError, ValueError) as e:
+            if bar is not None:
+                bar.close()
+            return _err(str(e))
+        if bar is not None:
+            bar.close()
+        for b in range(len(batch)):
+            rows[batch[b].name] = write_variant(sol, b, out_dir, batch[b].config)
+    ordered = [rows[v.name] for v in variants]
+    _write_csv(out_dir / "summary.csv", ordered)
+    print()
+    print(f"{'variant':<32} {'status':<11} {'cost':>10} {'tilt deg':>9} {'time s':>7} "
+          f"{'worst (x tol)':>22} {'iter':>6} {'wall s':>7}")
+    bad = []
+    for r in ordered:
+        k, ratio = _worst(r)
+        print(f"{r['name']:<32} {r['status']:<11} {r['cost']:>10.3e} {r['mean_trunk_tilt_deg']:>9.2f} "
+              f"{r['total_time']:>7.2f} {k + f' {ratio:.2f}':>22} {r['iterations']:>6} "
+              f"{r['wall_time_batch']:>7.1f}")
+        if r["status"] != "converged":
+            bad.append(r["name"])
+    print(f"\nresults in {out_dir} (summary.csv, one folder per variant)")
+    if bad:
+        print(f"{len(bad)} of {len(ordered)} variant(s) did not converge: {', '.join(bad)}",
+              file=sys.stderr)
+        return EXIT_NOT_CONVERGED
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- plot / usd
+def _load_results(path):
+    import numpy as np
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"results file {str(p)!r} does not exist")
+    try:
+        return dict(np.load(p, allow_pickle=False))
+    except Exception as e:  # noqa: BLE001 - any unreadable file is a usage error
+        raise FileNotFoundError(f"results file {str(p)!r} cannot be read as .npz: {e}") from None
+
+
+def cmd_plot(args) -> int:
+    from .export import plots
+
+    try:
+        res = _load_results(args.results)
+        out = Path(args.out or Path(args.results).parent / "plots")
+        paths = plots.plot_all(res, out) if not args.no_gif else [
+            p for f in (plots.plot_zmp_plan, plots.plot_zmp_time, plots.plot_durations,
+                        plots.plot_joint_angles, plots.plot_stick_strip)
+            for p in f(res, out / f"{f.__name__[5:]}.png")]
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        return _err(str(e).strip("'\""))
+    for p in paths:
+        print(p)
+    return EXIT_OK
+
+
+def cmd_export_usd(args) -> int:
+    from .export.usd import export_usd
+
+    try:
+        res = _load_results(args.results)
+        out = Path(args.out or Path(args.results).with_name("gait.usda"))
+        path = export_usd(res, out)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        return _err(str(e).strip("'\""))
+    print(path)
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="torchgait", description=(
+        "Predict 3D human walking by optimization (ZMP-balanced gait of a 31-DOF human, "
+        "Kim et al. 2008), for batches of gait variants."))
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    s = sub.add_parser("solve", help="solve the gait variants of a YAML config",
+                       description="Solve every variant of CONFIG; write results.npz, "
+                       "summary.json, USD and plots per variant and summary.csv per run.")
+    s.add_argument("config", help="YAML config, e.g. configs/level.yaml")
+    s.add_argument("--out", help="output folder [runs/NAME]")
+    s.add_argument("--device", help="cpu | cuda | cuda:N (overrides run.device)")
+    s.add_argument("--dtype", choices=["float32", "float64"], help="overrides run.dtype")
+    s.add_argument("--batch-size", type=int, help="variants per batched solve (run.batch_size)")
+    s.add_argument("--overwrite", action="store_true",
+                   help="solve variants again even if converged results exist in --out")
+    s.set_defaults(func=cmd_solve)
+    pl = sub.add_parser("plot", help="draw the paper's figures from a results.npz")
+    pl.add_argument("results", help="results.npz")
+    pl.add_argument("--out", help="folder for the PNGs [next to the file, plots/]")
+    pl.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    pl.set_defaults(func=cmd_plot)
+    u = sub.add_parser("export-usd", help="write a UsdSkel stage from a results.npz")
+    u.add_argument("results", help="results.npz")
+    u.add_argument("--out", help="gait.usda or gait.usdc [next to the file, gait.usda]")
+    u.set_defaults(func=cmd_export_usd)
+    m = sub.add_parser("model", help="print the model's segment / mass / DOF table")
+    m.add_argument("model", nargs="?", help="model YAML [the paper's kim2008 model]")
+    m.add_argument("--png", help="also draw the neutral posture (front and side) to this PNG")
+    m.set_defaults(func=cmd_model)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USAGE
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
