@@ -150,7 +150,7 @@ def test_limits(skel):
     # limits_deg are converted to rad
     knee = skel.dof_index("knee_extension_r")
     assert skel.dof_lower[knee].item() == pytest.approx(-140 * math.pi / 180, abs=1e-12)
-    assert skel.dof_upper[knee].item() == 0.0
+    assert skel.dof_upper[knee].item() == pytest.approx(5 * math.pi / 180, abs=1e-12)
     # plain limits are in rad / m, untouched (pelvis_tz in m)
     assert skel.dof_lower[30].item() == 0.3 and skel.dof_upper[30].item() == 1.5
 

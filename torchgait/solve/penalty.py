@@ -186,9 +186,11 @@ class _Merit:
             active = self.eq | (lam[ii] + rho[ii, None] * r > 0)
             rw = r * active.to(r.dtype) * rho[ii, None].sqrt()
             acc = torch.zeros_like(xs)
+            # the same probe signs for every variant, so that a variant's preconditioner does
+            # not depend on which other variants share its batch
             gen = torch.Generator(device="cpu").manual_seed(0)
             for k in range(probes):
-                u = (torch.randint(0, 2, rw.shape, generator=gen) * 2 - 1).to(rw)
+                u = (torch.randint(0, 2, rw.shape[1:], generator=gen) * 2 - 1).to(rw)
                 (gk,) = torch.autograd.grad((rw * u).sum(), xs, retain_graph=k < probes - 1)
                 acc = acc + gk * gk
         d = acc / probes
