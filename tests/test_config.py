@@ -98,11 +98,11 @@ def test_defaults_as_documented():
     assert (cfg.gait.d_min, cfg.gait.y_max, cfg.gait.max_total_time) == (0.1, 0.01, None)
     assert (cfg.cost.utp, cfg.cost.joint_acceleration, cfg.cost.total_time) == (1.0, 0.0, 0.0)
     d = cfg.discretization
-    assert (d.segments_per_stage, d.samples_per_segment, d.tolerances) == (3, 2, {})
+    assert (d.segments_per_stage, d.samples_per_segment, d.tolerances) == (6, 1, {})
     s = cfg.solver
-    assert (s.method, s.rho_init, s.rho_growth, s.rho_max, s.max_outer, s.max_inner, s.max_iter,
-            s.max_evals, s.history, s.warm_start) == (
-        "al", 10.0, 10.0, 1e9, 30, 300, 3000, 6000, 30, None)
+    assert (s.method, s.inner, s.kinematic_phase, s.rho_init, s.rho_growth, s.rho_max,
+            s.max_outer, s.max_inner, s.max_iter, s.max_evals, s.history, s.warm_start) == (
+        "al", "lm", True, 10.0, 4.0, 1e9, 30, 20, 300, 600, 30, None)
     o = cfg.output
     assert (o.rate_hz, o.usd, o.plots, o.gif) == (100.0, "usda", True, True)
     assert (cfg.run.dtype, cfg.run.device, cfg.run.batch_size) == ("float64", "cpu", 64)

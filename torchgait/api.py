@@ -8,7 +8,7 @@ are written by the CLI from the results files only.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +50,8 @@ def problem_settings(cfg: RunConfig) -> ProblemSettings:
 
 def solver_settings(cfg: RunConfig) -> SolverSettings:
     s = cfg.solver
-    return SolverSettings(method=s.method, rho_init=s.rho_init, rho_growth=s.rho_growth,
+    return SolverSettings(method=s.method, inner=s.inner, kinematic_phase=s.kinematic_phase,
+                          rho_init=s.rho_init, rho_growth=s.rho_growth,
                           rho_max=s.rho_max, max_outer=s.max_outer, max_inner=s.max_inner,
                           max_iter=s.max_iter, max_evals=s.max_evals, history=s.history)
 
@@ -155,8 +156,37 @@ def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress
         ws = base.solver.warm_start
         if ws is not None:
             x0 = warm_start_x(P, ws).expand(P.B, -1).clone()
-    res = solve_batch(P, x0, solver_settings(base), progress=progress)
+    res = solve_phases(P, x0, solver_settings(base), progress=progress)
     return Solution(P, res, list(variants), x0, time.perf_counter() - t0)
+
+
+KINEMATIC_FAMILIES = ("contact_height", "contact_slip", "toe_target", "swing_clearance",
+                      "joint_limits", "fca", "static_velocity", "static_acceleration", "duration")
+
+
+def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, progress=None):
+    """Optionally a kinematic phase (kinematic families only), then the full problem.
+
+    The kinematic phase turns the task-space guess into a motion whose stance feet really
+    stand still; the dynamic families (ZMP, yaw, friction) are then added. Iterations and
+    evaluations of both phases are summed in the result.
+    """
+    from .solve.gauss_newton import solve_batch_lm
+
+    run = solve_batch_lm if settings.inner == "lm" else solve_batch
+    first = None
+    if settings.kinematic_phase:
+        kin = tuple(f for f in P.settings.families if f in KINEMATIC_FAMILIES)
+        Pk = GaitProblem(P.skel, P.plan, P.gravity, P.x_init, P.x_final, P.mu, P.d_min,
+                         P.y_max, replace(P.settings, families=kin))
+        first = run(Pk, x0, settings, progress=progress)
+        x0 = first.x
+    res = run(P, x0, settings, progress=progress)
+    if first is not None:
+        res.iterations = res.iterations + first.iterations
+        res.evaluations = res.evaluations + first.evaluations
+        res.wall_time += first.wall_time
+    return res
 
 
 def solve(config: RunConfig, **kw) -> Solution:

@@ -195,8 +195,8 @@ class CostSection:
 class DiscretizationSection:
     """Spline segments per stage, samples per segment, {family: tolerance} overrides."""
 
-    segments_per_stage: int = 3
-    samples_per_segment: int = 2
+    segments_per_stage: int = 6
+    samples_per_segment: int = 1
     tolerances: dict[str, float] = field(default_factory=dict)
 
 
@@ -208,13 +208,15 @@ class SolverSection:
     """
 
     method: str = "al"
+    inner: str = "lm"
+    kinematic_phase: bool = True
     rho_init: float = 10.0
-    rho_growth: float = 10.0
+    rho_growth: float = 4.0
     rho_max: float = 1.0e9
     max_outer: int = 30
-    max_inner: int = 300
-    max_iter: int = 3000
-    max_evals: int = 6000
+    max_inner: int = 20
+    max_iter: int = 300
+    max_evals: int = 600
     history: int = 30
     warm_start: Path | None = None
 
@@ -493,6 +495,8 @@ _SCHEMA: dict[str, Any] = {
     },
     "solver": {
         "method": _choice("al", "penalty"),
+        "inner": _choice("lm", "lbfgs"),
+        "kinematic_phase": _bool,
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),
         "rho_max": _POSITIVE,

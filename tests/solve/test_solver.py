@@ -11,9 +11,10 @@ from torchgait.gait.problem import GaitProblem, ProblemSettings
 from torchgait.gait.stepping import make_plan, walk_stages
 from torchgait.model import load_skeleton
 from torchgait.solve.lbfgs import History, armijo_search
+from torchgait.solve.gauss_newton import _LSQ, solve_batch_lm
 from torchgait.solve.penalty import SolverSettings, _Merit, solve_batch
 
-SMALL = ProblemSettings(segments_per_stage=1, samples_per_segment=2)
+SMALL = ProblemSettings(segments_per_stage=2, samples_per_segment=1)
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +22,8 @@ def skel():
     return load_skeleton()
 
 
-def small_problem(skel, slopes=(0.0,), settings=SMALL, x_final=(0.5, 0, 0), n_steps=1):
+def small_problem(skel, slopes=(0.0,), settings=SMALL, x_final=(-0.5, 0, 0), n_steps=1):
+    # one step: the right foot swings, the left stays, so LT1 ends where it starts
     plan = make_plan(walk_stages(n_steps))
     return GaitProblem(skel, plan, slope_gravity(list(slopes)), [-0.5, 0, 0], list(x_final),
                        0.45, 0.1, 0.01, settings)
@@ -74,36 +76,51 @@ def test_merit_gradient_matches_finite_differences(skel):
     assert torch.allclose(fd, an, rtol=1e-5, atol=1e-6 * an.abs().max())
 
 
-def test_violation_falls_by_orders_of_magnitude(skel):
-    P = small_problem(skel)
+KIN = ProblemSettings(segments_per_stage=6, samples_per_segment=1,
+                      families=("contact_height", "contact_slip", "toe_target", "swing_clearance",
+                                "joint_limits", "fca", "static_velocity", "static_acceleration"))
+
+
+@pytest.mark.parametrize("inner", ["lm", "lbfgs"])
+def test_violation_falls_by_orders_of_magnitude(skel, inner):
+    # the kinematic families of a one-step walk (the solver's first phase)
+    P = small_problem(skel, settings=KIN)
     x0 = initial_guess(P)
     m = _Merit(P, SolverSettings())
     v0, _, _ = m.violation_at(x0, torch.ones(1, dtype=torch.bool))
-    res = solve_batch(P, x0, SolverSettings(max_evals=400, max_inner=60))
+    if inner == "lm":
+        res = solve_batch_lm(P, x0, SolverSettings(max_evals=80, max_inner=10))
+    else:
+        res = solve_batch(P, x0, SolverSettings(max_evals=400, max_inner=60))
     v1, _, _ = m.violation_at(res.x, torch.ones(1, dtype=torch.bool))
-    assert float(v1) < 1e-2 * float(v0)
+    assert float(v1) < 0.05 * float(v0)
+    assert float(v1) <= 1.0 and res.status[0] == "converged"
     assert res.status[0] in ("converged", "max_iter", "infeasible")
 
 
-def test_batched_equals_alone(skel):
-    settings = SolverSettings(max_evals=60, max_inner=20)
+@pytest.mark.parametrize("inner", ["lm", "lbfgs"])
+def test_batched_equals_alone(skel, inner):
+    run = solve_batch_lm if inner == "lm" else solve_batch
+    settings = SolverSettings(max_evals=30 if inner == "lm" else 60, max_inner=10)
     P = small_problem(skel, slopes=(0.0, 0.15))
     x0 = initial_guess(P)
-    both = solve_batch(P, x0, settings)
+    both = run(P, x0, settings)
     for b in range(2):
-        alone = solve_batch(P.select([b]), x0[b:b + 1], settings)
+        alone = run(P.select([b]), x0[b:b + 1], settings)
         assert both.iterations[b] == alone.iterations[0]
         assert (both.x[b] - alone.x[0]).abs().max() < 1e-6
 
 
-def test_nan_in_one_variant_leaves_others_identical(skel):
-    settings = SolverSettings(max_evals=40, max_inner=15)
+@pytest.mark.parametrize("inner", ["lm", "lbfgs"])
+def test_nan_in_one_variant_leaves_others_identical(skel, inner):
+    run = solve_batch_lm if inner == "lm" else solve_batch
+    settings = SolverSettings(max_evals=20 if inner == "lm" else 40, max_inner=10)
     P = small_problem(skel, slopes=(0.0, 0.15, 0.3))
     x0 = initial_guess(P)
-    ref = solve_batch(P, x0, settings)
+    ref = run(P, x0, settings)
     bad = x0.clone()
     bad[1, 5] = math.nan
-    res = solve_batch(P, bad, settings)
+    res = run(P, bad, settings)
     assert res.status[1] == "diverged"
     for b in (0, 2):
         assert torch.equal(res.x[b], ref.x[b])
@@ -124,3 +141,28 @@ def test_settings_are_validated():
         SolverSettings(method="newton")
     with pytest.raises(ValueError, match="rho_init"):
         SolverSettings(rho_init=0.0)
+
+
+def test_colored_jacobian_equals_dense(skel):
+    P = small_problem(skel, slopes=(0.0, 0.15))
+    x = initial_guess(P)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(2, dtype=torch.bool))
+    torch.manual_seed(0)
+    lam = torch.rand_like(r)
+    rho = torch.tensor([10.0, 100.0], dtype=torch.float64)
+    F, J = lsq.jacobian(P, x, lam, rho)
+    assert lsq.n_colors < x.shape[1]
+    for b in range(2):
+        f = lambda z: lsq.residual(P.select([b]), z[None], lam[b:b + 1], rho[b:b + 1])[0]  # noqa: E731
+        Jd = torch.autograd.functional.jacobian(f, x[b], vectorize=True, strategy="forward-mode")
+        torch.testing.assert_close(J[b], Jd, rtol=1e-9, atol=1e-9 * float(Jd.abs().max()))
+        torch.testing.assert_close(F[b], f(x[b]))
+
+
+def test_kinematic_phase_reaches_millimetres(skel):
+    Pk = small_problem(skel, settings=KIN)
+    res = solve_batch_lm(Pk, initial_guess(Pk), SolverSettings(max_evals=120, max_inner=15))
+    assert res.status[0] == "converged"
+    for k, v in res.violation.items():
+        assert float(v[0]) <= Pk.settings.tol(k), k

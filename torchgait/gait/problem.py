@@ -47,8 +47,8 @@ class ProblemSettings:
         step means a similar displacement for every coordinate; "none" uses raw units.
     """
 
-    segments_per_stage: int = 3
-    samples_per_segment: int = 2
+    segments_per_stage: int = 6
+    samples_per_segment: int = 1
     cost_weights: dict = field(default_factory=lambda: {"utp": 1.0})
     tolerances: dict = field(default_factory=dict)
     families: tuple = tuple(C.FAMILIES)

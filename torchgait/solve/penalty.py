@@ -37,10 +37,15 @@ class SolverSettings:
     """Settings of the continuation and of the inner L-BFGS.
 
     method: "al" (augmented Lagrangian, PHR multipliers) or "penalty" (quadratic penalty).
+    inner: the inner solver, "lm" (batched Levenberg-Marquardt on the merit as least
+        squares, solve/gauss_newton.py) or "lbfgs" (batched L-BFGS, solve/lbfgs.py).
+    kinematic_phase: first solve the kinematic families alone (contacts, toe targets,
+        limits, foot collision), then everything from there.
     rho_init, rho_growth, rho_max: penalty weight schedule (per variant).
     feas_reduction: rho grows unless the worst violation fell below this fraction of the last.
-    max_outer: multiplier / weight updates per variant. max_inner: L-BFGS iterations per update.
-    max_iter, max_evals: total L-BFGS iterations / objective evaluations per variant.
+    max_outer: multiplier / weight updates per variant. max_inner: inner iterations per update
+        (LM steps or L-BFGS iterations; L-BFGS needs ~10x the LM budgets).
+    max_iter, max_evals: total inner iterations / objective evaluations per variant (and phase).
     history: L-BFGS memory. first_step: infinity-norm of the first step after a reset.
     inner_ftol: an inner solve stops after 3 iterations whose relative decrease is below this.
     inner_gtol: an inner solve stops when |grad L|_inf <= inner_gtol * (1 + |L|).
@@ -48,17 +53,20 @@ class SolverSettings:
     precondition: scale L-BFGS's initial inverse Hessian by the inverse diagonal of the
         penalty's Gauss-Newton Hessian rho J^T J (estimated per variant with `probes` random
         +-1 probes of the active residuals, refreshed at every multiplier / weight update).
+    max_step: largest change of any design variable in one Gauss-Newton step (trust region).
     """
 
     method: str = "al"
+    inner: str = "lm"
+    kinematic_phase: bool = True
     rho_init: float = 10.0
-    rho_growth: float = 10.0
+    rho_growth: float = 4.0
     rho_max: float = 1e9
-    feas_reduction: float = 0.25
+    feas_reduction: float = 0.5
     max_outer: int = 30
-    max_inner: int = 300
-    max_iter: int = 3000
-    max_evals: int = 6000
+    max_inner: int = 20
+    max_iter: int = 300
+    max_evals: int = 600
     history: int = 30
     first_step: float = 1e-2
     inner_ftol: float = 1e-9
@@ -66,10 +74,13 @@ class SolverSettings:
     cost_scale: float = 1e-3
     precondition: bool = True
     probes: int = 8
+    max_step: float = 0.2
 
     def __post_init__(self):
         if self.method not in ("al", "penalty"):
             raise ValueError(f"method = {self.method!r}: allowed 'al' or 'penalty'")
+        if self.inner not in ("lm", "lbfgs"):
+            raise ValueError(f"inner = {self.inner!r}: allowed 'lm' or 'lbfgs'")
         for k in ("rho_init", "rho_growth", "rho_max", "cost_scale", "first_step"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"{k} = {getattr(self, k)!r}: must be > 0")

@@ -1,0 +1,249 @@
+"""Batched Levenberg-Marquardt on the augmented-Lagrangian merit written as least squares.
+
+The merit of solve/penalty.py is a sum of squares once the cost is one too (the UTP
+integrand |(x_pelv - x_sp3) x g|^2 is):
+
+    2 L_b = |c_b|^2 + rho_b sum_eq (r + lambda/rho)^2 + rho_b sum_ineq max(0, r + lambda/rho)^2 + const
+
+so Gauss-Newton applies with the residual vector
+    F_b = [ c_b ; sqrt(rho_b) (r + lambda/rho) ; sqrt(rho_b) max(0, r + lambda/rho) ].
+Each variant gets its own Jacobian (exact, forward-mode autograd), its own damping
+and its own accept / reject test; nothing is shared across the batch.
+
+The Jacobian is computed column-compressed: a control point only moves the samples of
+the four spline segments it spans, so columns whose row supports are disjoint share one
+forward-mode tangent (greedy column colouring of the structural pattern, found once per
+problem from a dense Jacobian). This cuts the tangents from n (~1300) to ~200.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+
+from .penalty import SolveResult, SolverSettings, _Merit
+
+
+class _LSQ:
+    """The least-squares residual vector F(x) (B, M) of the AL merit, and its Jacobian."""
+
+    def __init__(self, problem, settings: SolverSettings):
+        self.P, self.s = problem, settings
+        self.merit = _Merit(problem, settings)
+        self.colors = None
+
+    def cost_residuals(self, sub, ev) -> torch.Tensor:
+        w = sub.settings.cost_weights
+        cs = self.s.cost_scale
+        out = []
+        # sqrt of the quadrature weights; the final instant has weight 0, and sqrt has no
+        # derivative there, so it is masked instead of square-rooted
+        w0 = ev.weights                                              # (B, N) [s]
+        pos = w0 > 0
+        sq = torch.where(pos, w0, torch.ones_like(w0)).sqrt() * pos
+        if w.get("utp", 0):
+            kin = ev.kin
+            d = kin.frame_pos[:, :, sub.pelvis_frame] - kin.frame_pos[:, :, sub.sp3_frame]
+            g = sub.gravity / sub.gravity.norm(dim=-1, keepdim=True)
+            c = torch.linalg.cross(d, g[:, None].expand_as(d), dim=-1)
+            out.append((c * (sq * (w["utp"] / cs) ** 0.5)[..., None]).flatten(1))
+        if w.get("joint_acceleration", 0):
+            out.append((ev.qdd * (sq * (w["joint_acceleration"] / cs) ** 0.5)[..., None]).flatten(1))
+        if w.get("total_time", 0):
+            out.append((w["total_time"] * ev.stage_durations.sum(-1, keepdim=True) / cs).sqrt())
+        return torch.cat(out, 1) if out else ev.t[:, :0]
+
+    def residual(self, sub, x, lam, rho) -> torch.Tensor:
+        ev = sub.evaluate(x)
+        r = self.merit.residuals(ev)
+        sr = rho.sqrt()[:, None]
+        shifted = r + lam / rho[:, None]
+        con = torch.where(self.merit.eq, shifted, shifted.clamp(min=0)) * sr
+        return torch.cat([self.cost_residuals(sub, ev), con], 1)
+
+    def _pattern(self, sub, x, lam, rho):
+        # structural pattern from a dense Jacobian with every inequality
+        # treated as active (lambda huge), at a perturbed point and under a tilted gravity
+        # (level gravity would hide entries that a slope variant has), so that no
+        # structural entry is missed
+        big = torch.full_like(lam[:1], 1e6)
+        xp = x[:1] + 1e-3 * torch.randn(x[:1].shape, generator=torch.Generator().manual_seed(0),
+                                        dtype=x.dtype).to(x.device)
+        one = sub.select([0])
+        tilt = torch.tensor([[0.3, 0.2, 0.0]], dtype=x.dtype, device=x.device)
+        pat_problem = type(one)(one.skel, one.plan, one.gravity + tilt, one.x_init, one.x_final,
+                                one.mu, one.d_min, one.y_max, one.settings)
+        f = lambda z: self.residual(pat_problem, z[None], big, rho[:1])[0]  # noqa: E731
+        J = torch.autograd.functional.jacobian(f, xp[0], vectorize=True, strategy="forward-mode")
+        return J != 0
+
+    def _color(self, pattern: torch.Tensor):
+        """Greedy colouring: columns of one colour have disjoint row supports."""
+        M, n = pattern.shape
+        used = []          # per colour: (M,) bool rows taken
+        color = torch.empty(n, dtype=torch.long)
+        for c in range(n):
+            col = pattern[:, c]
+            for k, rows in enumerate(used):
+                if not bool((rows & col).any()):
+                    used[k] = rows | col
+                    color[c] = k
+                    break
+            else:
+                used.append(col.clone())
+                color[c] = len(used) - 1
+        return color
+
+    def jacobian(self, sub, x, lam, rho) -> tuple[torch.Tensor, torch.Tensor]:
+        """F (B, M) and J (B, M, n) at x (B, n)."""
+        if self.colors is None:
+            pat = self._pattern(sub, x, lam, rho)
+            self.pattern = pat
+            self.colors = self._color(pat.cpu()).to(x.device)
+            self.n_colors = int(self.colors.max()) + 1
+        n = x.shape[1]
+        seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
+        seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
+        fun = lambda z: self.residual(sub, z, lam, rho)  # noqa: E731
+
+        def jvp_one(t):
+            return torch.func.jvp(fun, (x,), (t.expand_as(x),))
+
+        F, Jc = torch.func.vmap(jvp_one, out_dims=(None, 0))(seeds)    # Jc: (K, B, M)
+        # decompress: J[b, m, c] = Jc[colour(c), b, m] where the pattern allows it
+        J = Jc[self.colors].permute(1, 2, 0) * self.pattern.to(x.dtype)[None]
+        return F, J
+
+
+def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = None,
+                   progress=None) -> SolveResult:
+    """AL / penalty continuation with a batched Levenberg-Marquardt inner solver.
+
+    Same statuses and result as `solve_batch`; `max_inner` counts LM iterations per
+    multiplier update, `max_iter` / `max_evals` the totals per variant (a Jacobian counts
+    as one evaluation).
+    """
+    s = settings or SolverSettings()
+    t_start = time.perf_counter()
+    B, n = x0.shape
+    opts = dict(dtype=x0.dtype, device=x0.device)
+    lsq = _LSQ(problem, s)
+    merit = lsq.merit
+    all_rows = torch.ones(B, dtype=torch.bool, device=x0.device)
+    x = x0.detach().clone()
+    viol, r0, _ = merit.violation_at(x, all_rows)
+    lam = torch.zeros(B, r0.shape[1], **opts)
+    rho = torch.full((B,), s.rho_init, **opts)
+    mu = torch.full((B,), 1e-3, **opts)
+    status = ["running"] * B
+    running = torch.isfinite(viol).clone()
+    for b in (~running).nonzero().flatten().tolist():
+        status[b] = "diverged"
+    iters = torch.zeros(B, dtype=torch.long, device=x0.device)
+    evals = torch.zeros_like(iters)
+    inner = torch.zeros_like(iters)
+    outer = torch.zeros_like(iters)
+    v_prev = viol.clone()
+    log = []
+    lam_eff = lambda: lam if s.method == "al" else torch.zeros_like(lam)  # noqa: E731
+    while bool(running.any()):
+        idx = tuple(int(i) for i in running.nonzero().flatten())
+        ii = torch.tensor(idx, device=x0.device)
+        sub = merit.sub(idx)
+        with torch.no_grad():
+            F, J = lsq.jacobian(sub, x[ii], lam_eff()[ii], rho[ii])
+        evals[ii] += 1
+        f0 = (F * F).sum(-1)
+        JtJ = J.transpose(1, 2) @ J
+        g = J.transpose(1, 2) @ F[..., None]
+        diag = JtJ.diagonal(dim1=1, dim2=2)
+        accepted = torch.zeros(len(idx), dtype=torch.bool, device=x0.device)
+        step_small = torch.zeros_like(accepted)
+        x_new = x[ii].clone()
+        f_new = f0.clone()
+        m = mu[ii].clone()
+        for _ in range(16):
+            todo = ~accepted
+            if not bool(todo.any()):
+                break
+            # Marquardt scaling by the diagonal, floored so that a variable the residuals barely
+            # see (an outer knot gap, say) cannot take an unbounded step
+            D = diag.clamp(min=1e-8 * diag.max(-1, keepdim=True).values.clamp(min=1e-300))
+            A = JtJ + torch.diag_embed(m[:, None] * D)
+            try:
+                L, info = torch.linalg.cholesky_ex(A)
+                dx = -torch.cholesky_solve(g, L)[..., 0]
+                dx = torch.where((info == 0)[:, None], dx, torch.zeros_like(dx))
+            except RuntimeError:  # pragma: no cover - cholesky_ex does not raise
+                dx = torch.zeros_like(x_new)
+            # trust region in the (lever-scaled) variables: at most max_step per entry
+            big = dx.abs().max(-1, keepdim=True).values
+            dx = dx * (s.max_step / big.clamp(min=s.max_step))
+            xt = x[ii] + dx
+            with torch.no_grad():
+                Ft = lsq.residual(sub, xt, lam_eff()[ii], rho[ii])
+            evals[ii] += todo.long()
+            ft = (Ft * Ft).sum(-1)
+            ok = todo & torch.isfinite(ft) & (ft < f0)
+            x_new = torch.where(ok[:, None], xt, x_new)
+            f_new = torch.where(ok, ft, f_new)
+            step_small |= ok & (dx.abs().max(-1).values < 1e-12)
+            accepted |= ok
+            m = torch.where(ok, (m / 3).clamp(min=1e-9), torch.where(todo, m * 4, m))
+        mu[ii] = m
+        x[ii] = x_new
+        iters[ii] += 1
+        inner[ii] += 1
+        rel = (f0 - f_new) / f0.clamp(min=1e-300)
+        # an inner solve ends when LM stalls (no decrease even with strong damping), when the
+        # decrease becomes negligible, or at max_inner
+        done_inner = ((~accepted) & (m > 1e6)) | (accepted & (rel < 1e-6)) | step_small \
+            | (inner[ii] >= s.max_inner)
+        budget = (iters[ii] >= s.max_iter) | (evals[ii] >= s.max_evals)
+        upd = done_inner | budget
+        if bool(upd.any()):
+            sel = ii[upd]
+            mask = torch.zeros(B, dtype=torch.bool, device=x0.device)
+            mask[sel] = True
+            v, r, jj = merit.violation_at(x, mask)
+            for j, b in enumerate(jj.tolist()):
+                vb = float(v[j])
+                bud = bool(budget[(ii == b).nonzero()[0, 0]])
+                if not math.isfinite(vb):
+                    status[b], running[b] = "diverged", False
+                elif vb <= 1.0:
+                    status[b], running[b] = "converged", False
+                elif bud:
+                    status[b], running[b] = "max_iter", False
+                else:
+                    if s.method == "al":
+                        rb = r[j]
+                        lam[b] = torch.where(merit.eq, lam[b] + rho[b] * rb,
+                                             torch.clamp(lam[b] + rho[b] * rb, min=0))
+                    if vb > s.feas_reduction * float(v_prev[b]):
+                        rho[b] = rho[b] * s.rho_growth
+                    v_prev[b] = vb
+                    outer[b] += 1
+                    inner[b] = 0
+                    if float(rho[b]) > s.rho_max:
+                        status[b], running[b] = "infeasible", False
+                    elif int(outer[b]) >= s.max_outer:
+                        status[b], running[b] = "max_iter", False
+                viol[b] = vb
+        entry = {"iteration": int(iters.max()), "running": int(running.sum()),
+                 "worst_violation": float(viol.max()), "rho_median": float(rho.median()),
+                 "evaluations": int(evals.max())}
+        log.append(entry)
+        if progress is not None:
+            progress(entry)
+    with torch.no_grad():
+        ev = problem.evaluate(x)
+        vio = problem.violations(ev)
+        cost = problem.weighted_cost(ev)
+    return SolveResult(x, status, iters, evals, outer, rho, vio, cost,
+                       time.perf_counter() - t_start, log)
+
+
+__all__ = ["solve_batch_lm"]
