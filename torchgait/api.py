@@ -111,8 +111,8 @@ class Solution:
     def names(self) -> list[str]:
         return [v.name for v in self.variants]
 
-    def summary(self, b: int) -> dict:
-        """summary.json contents of variant b."""
+    def summary(self, b: int, audit: bool = False) -> dict:
+        """summary.json contents of variant b; `audit` adds the dense-time audit (slow)."""
         import torchgait
 
         P, R, v = self.problem, self.result, self.variants[b]
@@ -141,6 +141,10 @@ class Solution:
             "batch_size": P.B,
             "versions": {"torchgait": torchgait.__version__, "torch": torch.__version__},
         }
+        if audit:
+            from .solve.audit import dense_audit
+
+            out["dense_audit"] = dense_audit(P, R.x, b)
         out.update(self.extra.get(b, {}))
         return out
 

@@ -92,14 +92,14 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
-def write_variant(sol, b: int, out_dir: Path, cfg) -> dict:
+def write_variant(sol, b: int, out_dir: Path, cfg, audit: bool = False) -> dict:
     """results.npz, summary.json, USD and plots of variant b into out_dir/NAME/."""
     from .export.results import dense_arrays, write_results_npz, write_summary_json
 
     name = sol.names[b]
     vdir = out_dir / name
     arrays = dense_arrays(sol.problem, sol.result.x, b, rate_hz=cfg.output.rate_hz)
-    summary = sol.summary(b)
+    summary = sol.summary(b, audit=audit)
     write_results_npz(vdir / "results.npz", arrays)
     if cfg.output.usd != "none":
         from .export.usd import export_usd
@@ -189,7 +189,7 @@ def cmd_solve(args) -> int:
         if bar is not None:
             bar.close()
         for b in range(len(batch)):
-            rows[batch[b].name] = write_variant(sol, b, out_dir, batch[b].config)
+            rows[batch[b].name] = write_variant(sol, b, out_dir, batch[b].config, audit=args.audit)
     ordered = [rows[v.name] for v in variants]
     _write_csv(out_dir / "summary.csv", ordered)
     print()
@@ -267,6 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", help="cpu | cuda | cuda:N (overrides run.device)")
     s.add_argument("--dtype", choices=["float32", "float64"], help="overrides run.dtype")
     s.add_argument("--batch-size", type=int, help="variants per batched solve (run.batch_size)")
+    s.add_argument("--audit", action="store_true",
+                   help="also integrate every constraint's violation over continuous time "
+                   "(torchdiffeq) into summary.json (slow: ~10 s per variant)")
     s.add_argument("--overwrite", action="store_true",
                    help="solve variants again even if converged results exist in --out")
     s.set_defaults(func=cmd_solve)

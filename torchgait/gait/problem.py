@@ -233,12 +233,36 @@ class GaitProblem:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, x: torch.Tensor) -> Evaluation:
-        """All residual families and cost terms at x (B, n_var)."""
+        """All residual families and cost terms at x (B, n_var), at the optimiser's samples."""
         s = self.settings
         ctrl, d_stage, d_outer = self.unpack(x)
         knots = self.knots(d_stage, d_outer)
         t, _ = spline.segment_sample_times(knots, s.samples_per_segment, include_end=True)
-        q, qd, qdd = spline.evaluate(ctrl, knots, t, self.sample_segment)
+        return self._evaluate(ctrl, d_stage, knots, t, self.sample_segment, self.contact,
+                              self.bos_edges, self.bos_mask, quadrature=True)
+
+    def evaluate_at(self, x: torch.Tensor, t: torch.Tensor) -> Evaluation:
+        """Residuals at arbitrary instants t (1, T) of a single variant (B = 1).
+
+        Used by the dense-time audit: the contact set and BOS are those of the stage that
+        contains each instant. The quadrature weights are not meaningful there.
+        """
+        if self.B != 1:
+            raise ValueError(f"evaluate_at needs a single-variant problem, got B={self.B}")
+        ctrl, d_stage, d_outer = self.unpack(x)
+        knots = self.knots(d_stage, d_outer)
+        seg = spline.find_segment(knots, t)[0]
+        stage = (seg // self.settings.segments_per_stage).clamp(max=self.G - 1)
+        plan = self.plan
+        dev = self.skel.device
+        return self._evaluate(ctrl, d_stage, knots, t, seg, plan.contact.to(dev)[stage],
+                              plan.bos_edges.to(dev)[stage], plan.bos_mask.to(dev)[stage],
+                              quadrature=False)
+
+    def _evaluate(self, ctrl, d_stage, knots, t, segment, contact, bos_edges, bos_mask,
+                  quadrature: bool):
+        s = self.settings
+        q, qd, qdd = spline.evaluate(ctrl, knots, t, segment)
         kin = forward_kinematics(self.skel, q, qd, qdd)
         w = igf_wrench(self.skel.segment_mass, kin.com_pos, kin.com_acc, self.gravity)
         m = self.skel.segment_mass[:, None, :, None]
@@ -247,7 +271,7 @@ class GaitProblem:
         res = {}
         fam = set(s.families)
         if "zmp" in fam:
-            res["zmp"] = C.zmp_in_bos(w.zmp, pts, self.bos_edges, self.bos_mask)
+            res["zmp"] = C.zmp_in_bos(w.zmp, pts, bos_edges, bos_mask)
         if "fca" in fam:
             res["fca"] = C.foot_collision(pts, self.skel.point_names)
         if "joint_limits" in fam:
@@ -264,11 +288,11 @@ class GaitProblem:
         if "friction" in fam:
             res["friction"] = C.friction(w.tangential, w.normal, self.mu, self.weight)
         if "contact_slip" in fam:
-            res["contact_slip"] = C.contact_slip(kin.point_vel, self.contact)
+            res["contact_slip"] = C.contact_slip(kin.point_vel, contact)
         if "contact_height" in fam:
-            res["contact_height"] = C.contact_height(pts, self.contact)
+            res["contact_height"] = C.contact_height(pts, contact)
         if "swing_clearance" in fam:
-            res["swing_clearance"] = C.swing_clearance(pts, self.contact)
+            res["swing_clearance"] = C.swing_clearance(pts, contact)
         if "duration" in fam:
             res["duration"] = self.d_min[:, None] - d_stage
         res = {k: v.flatten(1) for k, v in res.items()}
@@ -276,8 +300,11 @@ class GaitProblem:
         # cost, Eq. 25: sum over segments of f(s_p) * d_seg / n_samp; the final instant has weight 0
         k = s.segments_per_stage
         seg_d = (d_stage / k).repeat_interleave(k, dim=-1)                     # (B, n_seg)
-        wts = (seg_d / s.samples_per_segment).repeat_interleave(s.samples_per_segment, -1)
-        wts = torch.cat([wts, torch.zeros_like(wts[:, :1])], -1)               # (B, N)
+        if quadrature:
+            wts = (seg_d / s.samples_per_segment).repeat_interleave(s.samples_per_segment, -1)
+            wts = torch.cat([wts, torch.zeros_like(wts[:, :1])], -1)           # (B, N)
+        else:  # arbitrary instants (audit): no quadrature
+            wts = torch.zeros_like(t)
         f_utp, tilt = trunk_tilt(kin.frame_pos[:, :, self.pelvis_frame],
                                  kin.frame_pos[:, :, self.sp3_frame], self.gravity)
         cost = {"utp": (f_utp * wts).sum(-1),
