@@ -1,0 +1,106 @@
+"""The `torchgait` command as a user runs it: messages, exit codes, files."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from torchgait.cli import EXIT_USAGE, main
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT.parent / "shared" / "tools"))
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+BAD = {
+    "typo top-level": ("surfce:\n  slope: 0.1\n", "did you mean 'surface'"),
+    "typo nested": ("surface:\n  slop: 0.1\n", "surface.slop"),
+    "string slope": ("surface:\n  slope: steep\n", "surface.slope"),
+    "bool friction": ("surface:\n  friction: true\n", "surface.friction"),
+    "negative mass": ("model:\n  anthropometry:\n    body_mass: -70\n", "body_mass"),
+    "slope too steep": ("surface:\n  slope: 1.5\n", "surface.slope"),
+    "zero d_min": ("gait:\n  d_min: 0\n", "gait.d_min"),
+    "unknown method": ("solver:\n  method: newton\n", "solver.method"),
+    "float n_steps": ("plan:\n  n_steps: 2.5\n", "plan.n_steps"),
+    "missing model": ("model:\n  file: nowhere.yaml\n", "model.file"),
+    "bad sweep axis": ("sweep:\n  colour: [1, 2]\n", "sweep.colour"),
+    "yaml syntax": ("surface: [1, 2\n", "YAML"),
+    "not a mapping": ("- 1\n- 2\n", "mapping"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_config_exits_2_with_one_message(tmp_path, capsys, case):
+    text, needle = BAD[case]
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(text)
+    code, out, err = run(capsys, "solve", str(cfg), "--out", str(tmp_path / "out"))
+    assert code == EXIT_USAGE
+    assert "Traceback" not in err
+    assert needle.lower() in err.lower(), err
+    assert len(err.strip().splitlines()) <= 3
+
+
+def test_missing_config_file(tmp_path, capsys):
+    code, _, err = run(capsys, "solve", str(tmp_path / "missing.yaml"))
+    assert code == EXIT_USAGE and "missing.yaml" in err
+
+
+def test_missing_results_file(tmp_path, capsys):
+    for cmd in ("plot", "export-usd"):
+        code, _, err = run(capsys, cmd, str(tmp_path / "nope.npz"))
+        assert code == EXIT_USAGE and "nope.npz" in err
+
+
+def test_model_summary_and_png(tmp_path, capsys):
+    png = tmp_path / "posture.png"
+    code, out, _ = run(capsys, "model", "--png", str(png))
+    assert code == 0
+    assert "31 DOFs" in out and "82.80 kg" in out and "knee_extension_r" in out
+    assert png.stat().st_size > 10_000
+
+
+def test_model_bad_file(tmp_path, capsys):
+    bad = tmp_path / "m.yaml"
+    bad.write_text("segments: 3\n")
+    code, _, err = run(capsys, "model", str(bad))
+    assert code == EXIT_USAGE and "segments" in err
+
+
+def test_solve_writes_every_output_and_resumes(tmp_path, capsys):
+    from check_results import check
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(
+        "name: tiny\n"
+        "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
+        "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
+        "solver: {max_evals: 6, max_inner: 3, max_iter: 6}\n"
+        "output: {gif: false}\n"
+        "sweep: {slope: [0.0, 0.1]}\n")
+    out = tmp_path / "out"
+    code, stdout, err = run(capsys, "solve", str(cfg), "--out", str(out))
+    assert code in (0, 1)
+    rows = (out / "summary.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("name,status")
+    for d in sorted(p for p in out.iterdir() if p.is_dir()):
+        assert check(d / "results.npz") == []
+        s = json.loads((d / "summary.json").read_text())
+        assert s["status"] in ("converged", "max_iter", "infeasible", "diverged")
+        assert set(s["max_violation"]) >= {"zmp", "contact_slip", "yaw"}
+        assert (d / "gait.usda").exists()
+        assert {p.name for p in (d / "plots").iterdir()} >= {"zmp_plan.png", "durations.png"}
+        r = np.load(d / "results.npz", allow_pickle=False)
+        assert r["q"].shape[1] == 31
+    if code == 1:
+        assert "did not converge" in err
+    # a second run skips converged variants only and ends the same way
+    code2, stdout2, _ = run(capsys, "solve", str(cfg), "--out", str(out))
+    assert code2 == code
