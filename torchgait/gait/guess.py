@@ -52,7 +52,7 @@ def _hermite(t: torch.Tensor, tk: torch.Tensor, vk: torch.Tensor) -> torch.Tenso
     return h00 * v0 + h10 * h * m0 + h01 * v1 + h11 * h * m1
 
 
-def initial_guess(problem: GaitProblem, ds_duration: float = 0.3, ss_duration: float = 0.8,
+def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: float = 1.0,
                   lift: float = 0.05, heel_pitch: float = 0.35, fit_samples: int = 16) -> torch.Tensor:
     """Design vector x (B, n_var) of a walking-like motion for every variant.
 
