@@ -81,7 +81,8 @@ def build_problem(variants: list[Variant], *, device=None, dtype=None) -> GaitPr
 
 
 def warm_start_x(problem: GaitProblem, path) -> torch.Tensor:
-    """Design vector (1, n) from an earlier results.npz of the same structure."""
+    """Design vectors (B, n): every variant starts from an earlier results.npz of the same
+    stage sequence and discretisation."""
     r = np.load(path, allow_pickle=False)
     k = problem.settings.segments_per_stage
     ctrl = torch.as_tensor(r["control_points"], dtype=problem.skel.dtype,
@@ -91,9 +92,12 @@ def warm_start_x(problem: GaitProblem, path) -> torch.Tensor:
         raise ValueError(f"warm start {str(path)!r}: control points {tuple(ctrl.shape[1:])} and "
                          f"{gaps.numel()} knot gaps do not match this problem's "
                          f"({problem.D}, {problem.n_ctrl}) and {problem.n_seg + 4}")
-    stage = gaps[2:-2].reshape(problem.G, k).sum(-1)[None]
-    outer = torch.cat([gaps[:2], gaps[-2:]])[None]
-    return problem.pack(ctrl, stage, outer)
+    B = problem.B
+    stage = gaps[2:-2].reshape(problem.G, k).sum(-1)[None].expand(B, -1)
+    outer = torch.cat([gaps[:2], gaps[-2:]])[None].expand(B, -1)
+    stage = torch.maximum(stage, problem.d_min[:, None] * (1 + 1e-9))
+    outer = torch.maximum(outer, problem.d_min[:, None] / k * (1 + 1e-9))
+    return problem.pack(ctrl.expand(B, -1, -1), stage, outer)
 
 
 @dataclass
@@ -159,7 +163,7 @@ def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress
         x0 = initial_guess(P)
         ws = base.solver.warm_start
         if ws is not None:
-            x0 = warm_start_x(P, ws).expand(P.B, -1).clone()
+            x0 = warm_start_x(P, ws)
     res = solve_phases(P, x0, solver_settings(base), progress=progress)
     return Solution(P, res, list(variants), x0, time.perf_counter() - t0)
 
