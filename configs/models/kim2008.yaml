@@ -38,7 +38,11 @@
 #    de Leva (1996, J. Biomech. 29:1223), male: upper arm 0.5772, thigh 0.4095,
 #    shank 0.4459; forearm + hand 0.682 of the forearm length (Dempster 1955).
 #  - Foot geometry (derived, not in the paper): heel contact 0.5*L11 behind the
-#    ankle; heel width 6 cm, ball width 9 cm, toe width 7 cm; the toe joint axis
+#    ankle; the foot is a rectangle 8 cm wide. It has to be: Table 2 bounds the
+#    single-support BOS by the heel and toe corners alone, so the ball points must
+#    not stick out of the heel-toe outline, and Eq. 29 tests the feet against their
+#    medial ball-toe and heel-toe lines, which must be parallel to the foot's axis
+#    for a long narrow step not to raise a false collision. The toe joint axis
 #    lies on the sole under the ball, so the ball points B1/B2 stay on it and
 #    the heel can lift while ball and toe stay down. Point 1 is medial, 2 lateral.
 #  - Joint limits (healthy adult active range of motion): AAOS, "Joint Motion:
@@ -62,7 +66,7 @@ reference_stature: 1.75
 lengths: {L0: 5.63, L1: 5.44, L2: 6.00, L3: 18.13, L4: 12.57, L5: 30.48, L6: 24.74,
           L7: 8.52, L8: 9.00, L9: 38.26, L10: 39.45, L11: 9.00, L12: 9.00, L13: 10.00}
 # derived quantities, in length_unit, may use the lengths above
-parameters: {heel: 0.5*L11, w_heel: 6.0, w_ball: 9.0, w_toe: 7.0}
+parameters: {heel: 0.5*L11, w_heel: 8.0, w_ball: 8.0, w_toe: 8.0}
 # the paper's mass table (kg), per side for limbs; checked against the segments
 mass_table: {trunk: 35.00, pelvis: 14.00, upper_arm: 2.24, forearm_hand: 1.78,
              thigh: 8.00, shank: 3.72, foot_toes: 1.16}

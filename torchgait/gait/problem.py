@@ -330,4 +330,7 @@ class GaitProblem:
         sub = GaitProblem(self.skel.select(index), self.plan, self.gravity[index],
                           self.x_init[index], self.x_final[index], self.mu[index],
                           self.d_min[index], self.y_max[index], self.settings)
+        # the variable scaling is the batch's, so that a design vector means the same motion
+        # in the sub-problem (it is computed from the first body of the batch)
+        sub.lever = self.lever
         return sub

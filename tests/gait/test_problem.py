@@ -1,0 +1,256 @@
+"""GaitProblem: packing, batching, dtypes, gradients, static ends and evaluate_at."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from torchgait.dynamics import slope_gravity
+from torchgait.gait.guess import initial_guess
+from torchgait.gait.problem import GaitProblem, ProblemSettings
+from torchgait.gait.stepping import make_plan, walk_stages
+from torchgait.model import Anthropometry, load_skeleton, scale_skeleton
+
+F64 = torch.float64
+SMALL = ProblemSettings(segments_per_stage=2, samples_per_segment=1)
+SLOPES = (0.0, 0.15, 0.3)
+# families defined at every instant (not only at the ends or per stage)
+INSTANT_FAMILIES = ("zmp", "fca", "joint_limits", "yaw", "friction", "contact_slip",
+                    "contact_height", "swing_clearance")
+
+
+def make_problem(skel, slopes=SLOPES, settings=SMALL, dtype=F64, **kw):
+    args = dict(x_init=[-0.5, 0.0, 0.0], x_final=[-0.5, 0.0, 0.0], mu=0.45, d_min=0.1, y_max=0.01)
+    args.update(kw)
+    return GaitProblem(skel, make_plan(walk_stages(1)), slope_gravity(list(slopes), dtype=dtype),
+                       settings=settings, **args)
+
+
+@pytest.fixture(scope="module")
+def skel():
+    return load_skeleton(dtype=F64)
+
+
+@pytest.fixture(scope="module")
+def problem(skel):
+    # per-variant settings differ too, so that select() has something to get wrong
+    return make_problem(skel, mu=[0.45, 0.6, 0.8], y_max=[0.01, 0.5, 2.0],
+                        x_final=[[-0.5, 0.0, 0.0], [-0.45, 0.01, 0.0], [-0.55, -0.01, 0.0]])
+
+
+@pytest.fixture(scope="module")
+def x_guess(problem):
+    gen = torch.Generator().manual_seed(0)
+    x = initial_guess(problem)
+    return x + 0.01 * torch.randn(x.shape, dtype=F64, generator=gen)
+
+
+def random_x(problem, scale=1.0, seed=1):
+    gen = torch.Generator().manual_seed(seed)
+    return scale * torch.randn(problem.B, problem.n_var, dtype=F64, generator=gen)
+
+
+def test_sizes(problem):
+    # walk_stages(1): 3 stages x 2 segments, 9 control points, 5 free with exact static ends
+    assert (problem.B, problem.G, problem.n_seg, problem.n_ctrl, problem.n_free) == (3, 3, 6, 9, 5)
+    assert problem.n_var == 31 * 5 + 3 + 4
+    assert problem.N == 7
+    assert problem.sample_stage.tolist() == [0, 0, 1, 1, 2, 2, 2]
+
+
+# ---------------------------------------------------------------- pack / unpack
+
+@pytest.mark.parametrize("static_ends", ["exact", "constraint"])
+@pytest.mark.parametrize("dof_scale", ["lever", "none"])
+def test_unpack_pack_round_trip(skel, static_ends, dof_scale):
+    s = ProblemSettings(segments_per_stage=2, samples_per_segment=1, static_ends=static_ends,
+                        dof_scale=dof_scale)
+    P = make_problem(skel, settings=s)
+    x = random_x(P, 3.0)
+    ctrl, d_stage, d_outer = P.unpack(x)
+    assert ctrl.shape == (3, 31, P.n_ctrl) and d_stage.shape == (3, 3) and d_outer.shape == (3, 4)
+    x2 = P.pack(ctrl, d_stage, d_outer)
+    assert x2.shape == x.shape
+    assert float((x2 - x).abs().max()) < 1e-10
+    if static_ends == "exact":
+        assert torch.equal(ctrl[..., 0], ctrl[..., 2]) and torch.equal(ctrl[..., -1], ctrl[..., -3])
+
+
+def test_durations_bounded_by_construction(problem):
+    x = random_x(problem)
+    nc = problem.D * problem.n_free
+    x[:, nc:] = torch.tensor([-1e4, -50.0, -1.0, 0.0, -1e300, -30.0, 20.0], dtype=F64)
+    _, d_stage, d_outer = problem.unpack(x)
+    d_min = problem.d_min[:, None]
+    assert (d_stage >= d_min).all()
+    assert (d_outer >= d_min / 2).all()
+    assert torch.equal(d_stage[:, 0], problem.d_min)
+    ev = problem.evaluate(x)
+    assert (ev.residuals["duration"] <= 0).all()
+    assert all(torch.isfinite(r).all() for r in ev.residuals.values())
+    # and the softplus map: d = d_min + softplus(z)
+    assert torch.allclose(d_stage[:, 2] - problem.d_min, F.softplus(torch.tensor(-1.0, dtype=F64)).expand(3))
+
+
+def test_pack_then_unpack_returns_the_durations(problem, x_guess):
+    ctrl, d_stage, d_outer = problem.unpack(x_guess)
+    x = problem.pack(ctrl, d_stage + 0.25, d_outer)
+    _, d2, _ = problem.unpack(x)
+    assert torch.allclose(d2, d_stage + 0.25, atol=1e-12)
+
+
+# ---------------------------------------------------------------- batching
+
+def test_batched_evaluate_equals_single_variant_problems(problem, x_guess):
+    ev = problem.evaluate(x_guess)
+    for b in range(problem.B):
+        sub = problem.select([b])
+        assert sub.B == 1
+        e1 = sub.evaluate(x_guess[b:b + 1])
+        assert set(e1.residuals) == set(ev.residuals)
+        for k, r in ev.residuals.items():
+            assert e1.residuals[k].shape == (1, r.shape[1])
+            assert float((e1.residuals[k][0] - r[b]).abs().max()) <= 1e-12, (b, k)
+        for k, c in ev.cost.items():
+            assert float(e1.cost[k][0]) == pytest.approx(float(c[b]), abs=1e-12, rel=1e-12)
+        assert float((e1.zmp[0] - ev.zmp[b]).abs().max()) <= 1e-12
+
+
+def test_variants_see_their_own_slope(problem, x_guess):
+    # same motion, different gravity: friction and ZMP residuals differ, kinematics do not
+    x = x_guess[:1].expand(3, -1)
+    ev = problem.evaluate(x)
+    assert torch.equal(ev.q[0], ev.q[2])
+    assert float((ev.zmp[0] - ev.zmp[2]).abs().max()) > 1e-3
+
+
+def test_select_of_a_mixed_stature_batch_keeps_the_design_vector_meaning(skel):
+    bodies = scale_skeleton(skel, [Anthropometry(stature=s) for s in (1.6, 1.75, 1.9)])
+    P = make_problem(bodies)
+    x = initial_guess(P)
+    ev = P.evaluate(x)
+    for b in range(3):
+        e1 = P.select([b]).evaluate(x[b:b + 1])
+        for k, r in ev.residuals.items():
+            assert float((e1.residuals[k][0] - r[b]).abs().max()) <= 1e-12, (b, k)
+
+
+# ---------------------------------------------------------------- dtypes
+
+def test_float32_matches_float64(skel, problem, x_guess):
+    P32 = make_problem(skel.to(dtype=torch.float32), dtype=torch.float32,
+                       mu=[0.45, 0.6, 0.8], y_max=[0.01, 0.5, 2.0],
+                       x_final=[[-0.5, 0.0, 0.0], [-0.45, 0.01, 0.0], [-0.55, -0.01, 0.0]])
+    ev32 = P32.evaluate(x_guess.to(torch.float32))
+    ev64 = problem.evaluate(x_guess)
+    assert ev32.zmp.dtype == torch.float32
+    for r in ev32.residuals.values():
+        assert r.dtype == torch.float32 and torch.isfinite(r).all()
+    err = (ev32.zmp.double() - ev64.zmp).abs().max()
+    assert float(err) <= 1e-3 * float(ev64.zmp.abs().max())
+    assert float((ev32.residuals["zmp"].double() - ev64.residuals["zmp"]).abs().max()) < 1e-3
+
+
+# ---------------------------------------------------------------- gradients
+
+def test_gradcheck_of_zmp_and_utp(skel, x_guess):
+    P = make_problem(skel, slopes=(0.15,))
+    x0 = x_guess[1:2].clone()
+    nf = P.n_free
+    nc = P.D * nf
+    hip = P.skel.dof_index("hip_extension_r")
+    tx = P.skel.dof_index("pelvis_tx")
+    spine = P.skel.dof_index("spine1_flexion")
+    idx = torch.tensor([hip * nf + 2, tx * nf + 1, spine * nf + 3, nc + 1, nc + P.G + 3])
+    gen = torch.Generator().manual_seed(5)
+    wz = torch.rand(P.evaluate(x0).residuals["zmp"].shape, dtype=F64, generator=gen)
+
+    def f(z):
+        x = x0.clone()
+        x[:, idx] = z
+        ev = P.evaluate(x)
+        return (wz * ev.residuals["zmp"]).sum() + 10.0 * ev.cost["utp"].sum()
+
+    z = x0[:, idx].clone().requires_grad_()
+    assert torch.autograd.gradcheck(f, (z,), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+# ---------------------------------------------------------------- static ends
+
+@pytest.mark.parametrize("scale", [1.0, 5.0])
+def test_static_ends_hold_by_construction(problem, scale):
+    ev = problem.evaluate(random_x(problem, scale, seed=7))
+    assert float(ev.qd.abs().max()) > 1e-2 and float(ev.qdd.abs().max()) > 1e-2
+    assert float(ev.qd[:, [0, -1]].abs().max()) < 1e-10
+    assert float(ev.qdd[:, [0, -1]].abs().max()) < 1e-10
+    assert float(ev.residuals["static_velocity"].abs().max()) < 1e-10
+    assert float(ev.residuals["static_acceleration"].abs().max()) < 1e-10
+
+
+def test_static_ends_constraint_mode_is_free(skel):
+    s = ProblemSettings(segments_per_stage=2, samples_per_segment=1, static_ends="constraint")
+    P = make_problem(skel, settings=s)
+    assert P.n_free == P.n_ctrl
+    ev = P.evaluate(random_x(P))
+    assert float(ev.residuals["static_velocity"].abs().max()) > 1e-3
+
+
+# ---------------------------------------------------------------- evaluate_at
+
+@pytest.mark.parametrize("samples", [1, 2])
+def test_evaluate_at_sample_times_reproduces_evaluate(skel, samples, x_guess):
+    s = ProblemSettings(segments_per_stage=2, samples_per_segment=samples)
+    P = make_problem(skel, slopes=(0.15,), settings=s)
+    x = x_guess[1:2]   # the layout of x does not depend on samples_per_segment
+    ev = P.evaluate(x)
+    ea = P.evaluate_at(x, ev.t)
+    assert ev.t.shape == (1, P.N)
+    for k in INSTANT_FAMILIES:
+        assert ea.residuals[k].shape == ev.residuals[k].shape, k
+        assert float((ea.residuals[k] - ev.residuals[k]).abs().max()) <= 1e-12, k
+    assert float((ea.zmp - ev.zmp).abs().max()) <= 1e-12
+    assert (ea.weights == 0).all()
+
+
+def test_evaluate_at_between_samples_uses_the_stage_contact_set(skel, x_guess):
+    P = make_problem(skel, slopes=(0.15,))
+    x = x_guess[1:2]
+    ev = P.evaluate(x)
+    t_mid = 0.5 * (ev.t[:, 1:] + ev.t[:, :-1])
+    ea = P.evaluate_at(x, t_mid)
+    stage = P.sample_stage[:-1]        # the midpoint of two samples lies in the earlier stage
+    contact = P.plan.contact[stage]    # (N - 1, P)
+    h = ea.residuals["contact_height"].reshape(1, -1, 12)
+    assert (h[0][~contact] == 0).all()
+    c = ea.residuals["swing_clearance"].reshape(1, -1, 12)
+    assert (c[0][contact] == 0).all()
+
+
+def test_evaluate_at_needs_one_variant(problem, x_guess):
+    ev = problem.evaluate(x_guess)
+    with pytest.raises(ValueError, match="B=3"):
+        problem.evaluate_at(x_guess, ev.t[:1])
+
+
+# ---------------------------------------------------------------- misc
+
+def test_quadrature_weights_sum_to_total_time(problem, x_guess):
+    ev = problem.evaluate(x_guess)
+    assert torch.allclose(ev.weights.sum(-1), ev.stage_durations.sum(-1), atol=1e-12)
+    assert (ev.weights[:, -1] == 0).all()
+    assert torch.allclose(ev.cost["total_time"], ev.stage_durations.sum(-1))
+
+
+def test_bad_settings_raise():
+    with pytest.raises(ValueError, match="segments_per_stage"):
+        ProblemSettings(segments_per_stage=0)
+    with pytest.raises(ValueError, match="cost_weights"):
+        ProblemSettings(cost_weights={"speed": 1.0})
+    with pytest.raises(ValueError, match="static_ends"):
+        ProblemSettings(static_ends="soft")
+    with pytest.raises(ValueError, match="unknown constraint family"):
+        ProblemSettings(families=("zmp", "nope"))
+
+
+def test_bad_d_min_raises(skel):
+    with pytest.raises(ValueError, match="d_min"):
+        make_problem(skel, d_min=0.0)
