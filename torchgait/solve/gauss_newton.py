@@ -156,8 +156,10 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             F, J = lsq.jacobian(sub, x[ii], lam_eff()[ii], rho[ii])
         evals[ii] += 1
         f0 = (F * F).sum(-1)
-        JtJ = J.transpose(1, 2) @ J
-        g = J.transpose(1, 2) @ F[..., None]
+        # per variant, not as one batched matmul: BLAS picks kernels by batch size, and a
+        # variant's step must not depend on which others are still running
+        JtJ = torch.stack([Jb.T @ Jb for Jb in J])
+        g = torch.stack([Jb.T @ Fb[:, None] for Jb, Fb in zip(J, F)])
         diag = JtJ.diagonal(dim1=1, dim2=2)
         accepted = torch.zeros(len(idx), dtype=torch.bool, device=x0.device)
         step_small = torch.zeros_like(accepted)
@@ -172,12 +174,12 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             # see (an outer knot gap, say) cannot take an unbounded step
             D = diag.clamp(min=1e-8 * diag.max(-1, keepdim=True).values.clamp(min=1e-300))
             A = JtJ + torch.diag_embed(m[:, None] * D)
-            try:
-                L, info = torch.linalg.cholesky_ex(A)
-                dx = -torch.cholesky_solve(g, L)[..., 0]
-                dx = torch.where((info == 0)[:, None], dx, torch.zeros_like(dx))
-            except RuntimeError:  # pragma: no cover - cholesky_ex does not raise
-                dx = torch.zeros_like(x_new)
+            steps = []
+            for Ab, gb in zip(A, g):
+                L, info = torch.linalg.cholesky_ex(Ab)
+                steps.append(-torch.cholesky_solve(gb, L)[:, 0] if int(info) == 0
+                             else torch.zeros_like(gb[:, 0]))
+            dx = torch.stack(steps)
             # trust region in the (lever-scaled) variables: at most max_step per entry
             big = dx.abs().max(-1, keepdim=True).values
             dx = dx * (s.max_step / big.clamp(min=s.max_step))
