@@ -7,7 +7,6 @@ surface normal n); a slope enters only through the gravity vector (Eq. 42).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch

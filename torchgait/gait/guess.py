@@ -24,7 +24,6 @@ import math
 import torch
 
 from .. import spline
-from ..model.kinematics import forward_kinematics
 from .problem import GaitProblem
 
 

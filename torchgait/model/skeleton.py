@@ -463,7 +463,7 @@ def skeleton_from_dict(data: dict, *, dtype=torch.float64, device=None) -> Skele
         raise ModelError(f"segments: the joints define {len(dof_info)} DOFs, expected "
                          f"{N_DOF} (q0..q{N_DOF - 1}); missing q indices {missing}")
     # the first DOF of each joint hangs from the parent segment's frame
-    for qi, info in dof_info.items():
+    for info in dof_info.values():
         if info["first"]:
             ps = seg_parent[info["segment"]]
             info["parent"] = -1 if ps == -1 else seg_frame[ps]

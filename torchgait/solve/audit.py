@@ -16,8 +16,8 @@ import math
 import torch
 from torchdiffeq import odeint
 
-from ..gait import constraints as C
 from .. import spline
+from ..gait import constraints as C
 
 POINT_FAMILIES = ("toe_target", "static_velocity", "static_acceleration", "duration")
 

@@ -18,12 +18,11 @@ problem from a dense Jacobian). This cuts the tangents from n (~1300) to ~200.
 
 from __future__ import annotations
 
-import math
 import time
 
 import torch
 
-from .penalty import SolveResult, SolverSettings, _Merit
+from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
 
 
 class _LSQ:
@@ -134,48 +133,39 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     all_rows = torch.ones(B, dtype=torch.bool, device=x0.device)
     x = x0.detach().clone()
     viol, r0, _ = merit.violation_at(x, all_rows)
-    lam = torch.zeros(B, r0.shape[1], **opts)
-    rho = torch.full((B,), s.rho_init, **opts)
+    st = _State.start(viol, r0.shape[1], s)
+    running = st.running
     mu = torch.full((B,), 1e-3, **opts)
-    status = ["running"] * B
-    running = torch.isfinite(viol).clone()
-    for b in (~running).nonzero().flatten().tolist():
-        status[b] = "diverged"
     iters = torch.zeros(B, dtype=torch.long, device=x0.device)
     evals = torch.zeros_like(iters)
     inner = torch.zeros_like(iters)
-    outer = torch.zeros_like(iters)
-    v_prev = viol.clone()
     log = []
-    lam_eff = lambda: lam if s.method == "al" else torch.zeros_like(lam)  # noqa: E731
+    lam_eff = lambda: st.lam if s.method == "al" else torch.zeros_like(st.lam)  # noqa: E731
     while bool(running.any()):
         idx = tuple(int(i) for i in running.nonzero().flatten())
         ii = torch.tensor(idx, device=x0.device)
         sub = merit.sub(idx)
         with torch.no_grad():
-            F, J = lsq.jacobian(sub, x[ii], lam_eff()[ii], rho[ii])
+            F, J = lsq.jacobian(sub, x[ii], lam_eff()[ii], st.rho[ii])
         evals[ii] += 1
         f0 = (F * F).sum(-1)
         # per variant, not as one batched matmul: BLAS picks kernels by batch size, and a
         # variant's step must not depend on which others are still running
         JtJ = torch.stack([Jb.T @ Jb for Jb in J])
-        g = torch.stack([Jb.T @ Fb[:, None] for Jb, Fb in zip(J, F)])
+        g = torch.stack([Jb.T @ Fb[:, None] for Jb, Fb in zip(J, F, strict=True)])
         diag = JtJ.diagonal(dim1=1, dim2=2)
+        # Marquardt scaling by the diagonal, floored so that a variable the residuals barely
+        # see (an outer knot gap, say) cannot take an unbounded step
+        D = diag.clamp(min=1e-8 * diag.max(-1, keepdim=True).values.clamp(min=1e-300))
         accepted = torch.zeros(len(idx), dtype=torch.bool, device=x0.device)
         step_small = torch.zeros_like(accepted)
-        x_new = x[ii].clone()
-        f_new = f0.clone()
-        m = mu[ii].clone()
+        x_new, f_new, m = x[ii].clone(), f0.clone(), mu[ii].clone()
         for _ in range(16):
             todo = ~accepted
             if not bool(todo.any()):
                 break
-            # Marquardt scaling by the diagonal, floored so that a variable the residuals barely
-            # see (an outer knot gap, say) cannot take an unbounded step
-            D = diag.clamp(min=1e-8 * diag.max(-1, keepdim=True).values.clamp(min=1e-300))
-            A = JtJ + torch.diag_embed(m[:, None] * D)
             steps = []
-            for Ab, gb in zip(A, g):
+            for Ab, gb in zip(JtJ + torch.diag_embed(m[:, None] * D), g, strict=True):
                 L, info = torch.linalg.cholesky_ex(Ab)
                 steps.append(-torch.cholesky_solve(gb, L)[:, 0] if int(info) == 0
                              else torch.zeros_like(gb[:, 0]))
@@ -185,7 +175,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             dx = dx * (s.max_step / big.clamp(min=s.max_step))
             xt = x[ii] + dx
             with torch.no_grad():
-                Ft = lsq.residual(sub, xt, lam_eff()[ii], rho[ii])
+                Ft = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii])
             evals[ii] += todo.long()
             ft = (Ft * Ft).sum(-1)
             ok = todo & torch.isfinite(ft) & (ft < f0)
@@ -201,51 +191,18 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         rel = (f0 - f_new) / f0.clamp(min=1e-300)
         # an inner solve ends when LM stalls (no decrease even with strong damping), when the
         # decrease becomes negligible, or at max_inner
-        done_inner = ((~accepted) & (m > 1e6)) | (accepted & (rel < 1e-6)) | step_small \
+        done = torch.zeros(B, dtype=torch.bool, device=x0.device)
+        done[ii] = ((~accepted) & (m > 1e6)) | (accepted & (rel < 1e-6)) | step_small \
             | (inner[ii] >= s.max_inner)
-        budget = (iters[ii] >= s.max_iter) | (evals[ii] >= s.max_evals)
-        upd = done_inner | budget
-        if bool(upd.any()):
-            sel = ii[upd]
-            mask = torch.zeros(B, dtype=torch.bool, device=x0.device)
-            mask[sel] = True
-            v, r, jj = merit.violation_at(x, mask)
-            for j, b in enumerate(jj.tolist()):
-                vb = float(v[j])
-                bud = bool(budget[(ii == b).nonzero()[0, 0]])
-                if not math.isfinite(vb):
-                    status[b], running[b] = "diverged", False
-                elif vb <= 1.0:
-                    status[b], running[b] = "converged", False
-                elif bud:
-                    status[b], running[b] = "max_iter", False
-                else:
-                    if s.method == "al":
-                        rb = r[j]
-                        lam[b] = torch.where(merit.eq, lam[b] + rho[b] * rb,
-                                             torch.clamp(lam[b] + rho[b] * rb, min=0))
-                    if vb > s.feas_reduction * float(v_prev[b]):
-                        rho[b] = rho[b] * s.rho_growth
-                    v_prev[b] = vb
-                    outer[b] += 1
-                    inner[b] = 0
-                    if float(rho[b]) > s.rho_max:
-                        status[b], running[b] = "infeasible", False
-                    elif int(outer[b]) >= s.max_outer:
-                        status[b], running[b] = "max_iter", False
-                viol[b] = vb
-        entry = {"iteration": int(iters.max()), "running": int(running.sum()),
-                 "worst_violation": float(viol.max()), "rho_median": float(rho.median()),
-                 "evaluations": int(evals.max())}
+        budget = running & ((iters >= s.max_iter) | (evals >= s.max_evals))
+        if bool((done | budget).any()):
+            changed = st.update(merit, x, done | budget, done, budget, s)
+            inner[changed] = 0
+        entry = st.log_entry(iters, evals)
         log.append(entry)
         if progress is not None:
             progress(entry)
-    with torch.no_grad():
-        ev = problem.evaluate(x)
-        vio = problem.violations(ev)
-        cost = problem.weighted_cost(ev)
-    return SolveResult(x, status, iters, evals, outer, rho, vio, cost,
-                       time.perf_counter() - t_start, log)
+    return _result(problem, x, st, iters, evals, t_start, log)
 
 
 __all__ = ["solve_batch_lm"]

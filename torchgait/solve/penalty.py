@@ -219,6 +219,79 @@ class _Merit:
         return self.normalized_violation(r), r, ii
 
 
+@dataclass
+class _State:
+    """Per-variant continuation state shared by both inner solvers (B variants, R residuals)."""
+
+    status: list
+    running: torch.Tensor   # (B,) bool
+    lam: torch.Tensor       # (B, R) multipliers
+    rho: torch.Tensor       # (B,) penalty weights
+    viol: torch.Tensor      # (B,) worst normalised violation at the last update
+    v_prev: torch.Tensor    # (B,) the same at the previous update
+    outer: torch.Tensor     # (B,) long
+
+    @staticmethod
+    def start(viol: torch.Tensor, R: int, s: SolverSettings) -> _State:
+        B = viol.shape[0]
+        running = torch.isfinite(viol).clone()
+        status = ["running" if bool(r) else "diverged" for r in running]
+        return _State(status, running, torch.zeros(B, R, dtype=viol.dtype, device=viol.device),
+                      torch.full((B,), s.rho_init, dtype=viol.dtype, device=viol.device),
+                      viol.clone(), viol.clone(), torch.zeros(B, dtype=torch.long,
+                                                              device=viol.device))
+
+    def update(self, merit: _Merit, x: torch.Tensor, mask: torch.Tensor, inner_done: torch.Tensor,
+               out_of_budget: torch.Tensor, s: SolverSettings) -> torch.Tensor:
+        """Outer step for the variants in mask (B,): stop, or update lambda / rho.
+
+        A variant converges when every family meets its tolerance at the end of an inner
+        solve; otherwise the multipliers move (augmented Lagrangian) and rho grows unless the
+        violation fell below feas_reduction of the last one. Returns the (B,) mask of variants
+        that go on with a changed objective.
+        """
+        v, r, ii = merit.violation_at(x, mask)
+        changed = torch.zeros_like(mask)
+        for j, b in enumerate(ii.tolist()):
+            vb = float(v[j])
+            if not math.isfinite(vb):
+                self.status[b], self.running[b] = "diverged", False
+            elif vb <= 1.0 and bool(inner_done[b]):
+                self.status[b], self.running[b] = "converged", False
+            elif bool(out_of_budget[b]):
+                self.status[b], self.running[b] = "max_iter", False
+            else:
+                if s.method == "al":
+                    step = self.lam[b] + self.rho[b] * r[j]
+                    self.lam[b] = torch.where(merit.eq, step, step.clamp(min=0))
+                if vb > s.feas_reduction * float(self.v_prev[b]):
+                    self.rho[b] = self.rho[b] * s.rho_growth
+                self.v_prev[b] = vb
+                self.outer[b] += 1
+                if float(self.rho[b]) > s.rho_max:
+                    self.status[b], self.running[b] = "infeasible", False
+                elif int(self.outer[b]) >= s.max_outer:
+                    self.status[b], self.running[b] = "max_iter", False
+                else:
+                    changed[b] = True
+            self.viol[b] = vb
+        return changed
+
+    def log_entry(self, iters: torch.Tensor, evals: torch.Tensor) -> dict:
+        return {"iteration": int(iters.max()), "running": int(self.running.sum()),
+                "worst_violation": float(self.viol.max()), "rho_median": float(self.rho.median()),
+                "evaluations": int(evals.max())}
+
+
+def _result(problem, x, st: _State, iters, evals, t_start, log) -> SolveResult:
+    with torch.no_grad():
+        ev = problem.evaluate(x)
+        vio = problem.violations(ev)
+        cost = problem.weighted_cost(ev)
+    return SolveResult(x, st.status, iters, evals, st.outer, st.rho, vio, cost,
+                       time.perf_counter() - t_start, log)
+
+
 def solve_batch(problem, x0: torch.Tensor, settings: SolverSettings | None = None,
                 progress=None) -> SolveResult:
     """Minimise every variant's merit from x0 (B, n); returns per-variant results.
@@ -234,23 +307,19 @@ def solve_batch(problem, x0: torch.Tensor, settings: SolverSettings | None = Non
     all_rows = torch.ones(B, dtype=torch.bool, device=x0.device)
     x = x0.detach().clone()
     viol, r0, _ = merit.violation_at(x, all_rows)
-    R = r0.shape[1]
-    lam = torch.zeros(B, R, **opts)
-    rho = torch.full((B,), s.rho_init, **opts)
-    f, g = merit(x, all_rows, lam, rho)
+    st = _State.start(viol, r0.shape[1], s)
+    f, g = merit(x, all_rows, st.lam, st.rho)
+    for b in (~torch.isfinite(f)).nonzero().flatten().tolist():
+        st.status[b], st.running[b] = "diverged", False
     hist = History.empty(B, n, s.history, **opts)
-    dinv = (1.0 / merit.gn_diagonal(x, all_rows, lam, rho, s.probes)) if s.precondition else None
-    status = ["running"] * B
-    running = torch.isfinite(f).clone()
-    for b in (~running).nonzero().flatten().tolist():
-        status[b] = "diverged"
+    dinv = (1.0 / merit.gn_diagonal(x, all_rows, st.lam, st.rho, s.probes)) \
+        if s.precondition else None
     iters = torch.zeros(B, dtype=torch.long, device=x0.device)
     evals = torch.ones(B, dtype=torch.long, device=x0.device)
     inner = torch.zeros_like(iters)
-    outer = torch.zeros_like(iters)
     stall = torch.zeros_like(iters)
-    v_prev = viol.clone()
     log = []
+    running = st.running
     while bool(running.any()):
         pg = g if dinv is None else g * dinv
         gamma0 = s.first_step / pg.abs().max(-1).values.clamp(min=1e-300)
@@ -260,7 +329,7 @@ def solve_batch(problem, x0: torch.Tensor, settings: SolverSettings | None = Non
             hist.reset(bad_dir)
             d = torch.where(bad_dir[:, None], -gamma0[:, None] * pg, d)
         x_new, f_new, g_new, _, ok, ne = armijo_search(
-            lambda xt, m: merit(xt, m, lam, rho), x, f, g, d, running)
+            lambda xt, m: merit(xt, m, st.lam, st.rho), x, f, g, d, running)
         evals += ne
         iters += running.long()
         inner += running.long()
@@ -275,64 +344,25 @@ def solve_batch(problem, x0: torch.Tensor, settings: SolverSettings | None = Non
         inner_done = running & ((inner >= s.max_inner) | (stall >= 3)
                                 | (gnorm <= s.inner_gtol * (1 + f.abs()))
                                 | (ls_fail & ~had_memory))
-        # budgets
         out_of_budget = running & ((iters >= s.max_iter) | (evals >= s.max_evals))
         if bool((inner_done | out_of_budget).any()):
-            upd = inner_done | out_of_budget
-            v, r, ii = merit.violation_at(x, upd)
-            for j, b in enumerate(ii.tolist()):
-                vb = float(v[j])
-                if not math.isfinite(vb):
-                    status[b] = "diverged"
-                    running[b] = False
-                elif vb <= 1.0 and bool(inner_done[b]):
-                    status[b] = "converged"
-                    running[b] = False
-                elif bool(out_of_budget[b]):
-                    status[b] = "max_iter"
-                    running[b] = False
-                else:
-                    if s.method == "al":
-                        rb = r[j]
-                        lam[b] = torch.where(merit.eq, lam[b] + rho[b] * rb,
-                                             torch.clamp(lam[b] + rho[b] * rb, min=0))
-                    if vb > s.feas_reduction * float(v_prev[b]):
-                        rho[b] = rho[b] * s.rho_growth
-                    v_prev[b] = vb
-                    outer[b] += 1
-                    if float(rho[b]) > s.rho_max:
-                        status[b] = "infeasible"
-                        running[b] = False
-                    elif int(outer[b]) >= s.max_outer:
-                        status[b] = "max_iter"
-                        running[b] = False
-                viol[b] = vb
-            reset = upd & running
+            reset = st.update(merit, x, inner_done | out_of_budget, inner_done, out_of_budget, s)
             if bool(reset.any()):
+                # the variant's objective changed: new memory, preconditioner, merit value
                 hist.reset(reset)
                 inner[reset] = 0
                 stall[reset] = 0
                 if dinv is not None:
-                    dinv = torch.where(reset[:, None],
-                                       1.0 / merit.gn_diagonal(x, reset, lam, rho, s.probes), dinv)
-                f_r, g_r = merit(x, reset, lam, rho)
+                    dinv = torch.where(reset[:, None], 1.0 / merit.gn_diagonal(
+                        x, reset, st.lam, st.rho, s.probes), dinv)
+                f_r, g_r = merit(x, reset, st.lam, st.rho)
                 evals += reset.long()
                 f = torch.where(reset, f_r, f)
                 g = torch.where(reset[:, None], g_r, g)
-                bad = reset & ~torch.isfinite(f)
-                for b in bad.nonzero().flatten().tolist():
-                    status[b] = "diverged"
-                    running[b] = False
-        entry = {"iteration": int(iters.max()), "running": int(running.sum()),
-                 "worst_violation": float(viol.max()), "rho_median": float(rho.median()),
-                 "evaluations": int(evals.max())}
+                for b in (reset & ~torch.isfinite(f)).nonzero().flatten().tolist():
+                    st.status[b], st.running[b] = "diverged", False
+        entry = st.log_entry(iters, evals)
         log.append(entry)
         if progress is not None:
             progress(entry)
-
-    with torch.no_grad():
-        ev = problem.evaluate(x)
-        vio = problem.violations(ev)
-        cost = problem.weighted_cost(ev)
-    return SolveResult(x, status, iters, evals, outer, rho, vio, cost,
-                       time.perf_counter() - t_start, log)
+    return _result(problem, x, st, iters, evals, t_start, log)
