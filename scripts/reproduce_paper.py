@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     for g, st in enumerate(rows[0]["stage_names"]):
         line(f"stage {g + 1} {st} (s)", [f"{r['stage_durations'][g]:.3f}" for r in rows])
     line("DS at d_min (paper: yes)", [str(all(abs(d - 0.1) < 5e-3 for d, s in zip(
-        r["stage_durations"], r["stage_names"]) if s.endswith("DS"))) for r in rows])
+        r["stage_durations"], r["stage_names"], strict=True) if s.endswith("DS"))) for r in rows])
     line("iterations", [str(r["iterations"]) for r in rows])
     line("iterations (paper)", [str(PAPER[r["name"]]["iterations"]) for r in rows])
     line("evaluations", [str(r["evaluations"]) for r in rows])

@@ -90,7 +90,7 @@ def test_make_plan_rejects_empty():
 # ---------------------------------------------------------------- Table 1
 
 def contact_names(plan, g):
-    return {n for n, c in zip(FOOT_POINT_NAMES, plan.contact[g].tolist()) if c}
+    return {n for n, c in zip(FOOT_POINT_NAMES, plan.contact[g].tolist(), strict=False) if c}
 
 
 def test_contact_sets_match_table_1():
@@ -138,14 +138,14 @@ def test_bos_is_a_closed_convex_clockwise_polygon(stage, neutral_points):
     pts = stance_points(neutral_points, stage)
     edges = BOS_TABLE[stage]
     # a closed chain: every edge starts where the previous one ends
-    for e0, e1 in zip(edges, edges[1:] + edges[:1]):
+    for e0, e1 in zip(edges, edges[1:] + edges[:1], strict=False):
         assert e0[1] == e1[0]
     verts = torch.stack([pts[IDX[a]] for a, _ in edges])
     centroid = verts.mean(0)
     for a, b in edges:
         assert float(edge_distance(centroid, pts[IDX[a]], pts[IDX[b]])) < -0.01
     cross = []
-    for (a0, b0), (a1, b1) in zip(edges, edges[1:] + edges[:1]):
+    for (a0, b0), (a1, b1) in zip(edges, edges[1:] + edges[:1], strict=False):
         u, v = pts[IDX[b0]] - pts[IDX[a0]], pts[IDX[b1]] - pts[IDX[a1]]
         cross.append(float(u[0] * v[1] - u[1] * v[0]))
     # clockwise seen from above: every turn is to the right
@@ -188,5 +188,5 @@ def test_single_support_corner_points_lie_in_the_bos(stage, neutral_points):
 
 
 def test_contact_table_strings_are_well_formed():
-    for s, row in CONTACT_TABLE.items():
+    for _s, row in CONTACT_TABLE.items():
         assert len(row) == len(FOOT_POINT_NAMES) and set(row) <= {"Y", "N"}

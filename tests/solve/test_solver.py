@@ -10,8 +10,8 @@ from torchgait.gait.guess import initial_guess
 from torchgait.gait.problem import GaitProblem, ProblemSettings
 from torchgait.gait.stepping import make_plan, walk_stages
 from torchgait.model import load_skeleton
-from torchgait.solve.lbfgs import History, armijo_search
 from torchgait.solve.gauss_newton import _LSQ, solve_batch_lm
+from torchgait.solve.lbfgs import History, armijo_search
 from torchgait.solve.penalty import SolverSettings, _Merit, solve_batch
 
 SMALL = ProblemSettings(segments_per_stage=2, samples_per_segment=1)
@@ -154,7 +154,7 @@ def test_colored_jacobian_equals_dense(skel):
     F, J = lsq.jacobian(P, x, lam, rho)
     assert lsq.n_colors < x.shape[1]
     for b in range(2):
-        f = lambda z: lsq.residual(P.select([b]), z[None], lam[b:b + 1], rho[b:b + 1])[0]  # noqa: E731
+        f = lambda z, b=b: lsq.residual(P.select([b]), z[None], lam[b:b + 1], rho[b:b + 1])[0]  # noqa: E731
         Jd = torch.autograd.functional.jacobian(f, x[b], vectorize=True, strategy="forward-mode")
         torch.testing.assert_close(J[b], Jd, rtol=1e-9, atol=1e-9 * float(Jd.abs().max()))
         torch.testing.assert_close(F[b], f(x[b]))
