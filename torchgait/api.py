@@ -171,6 +171,12 @@ KINEMATIC_FAMILIES = ("contact_height", "contact_slip", "toe_target", "swing_cle
                       "joint_limits", "fca", "static_velocity", "static_acceleration", "duration")
 
 
+def _tagged(progress, phase: str):
+    if progress is None:
+        return None
+    return lambda e: progress({**e, "phase": phase})
+
+
 def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, progress=None):
     """Optionally a kinematic phase (kinematic families only), then the full problem.
 
@@ -186,9 +192,9 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
         kin = tuple(f for f in P.settings.families if f in KINEMATIC_FAMILIES)
         Pk = GaitProblem(P.skel, P.plan, P.gravity, P.x_init, P.x_final, P.mu, P.d_min,
                          P.y_max, replace(P.settings, families=kin))
-        first = run(Pk, x0, settings, progress=progress)
+        first = run(Pk, x0, settings, progress=_tagged(progress, "kinematic"))
         x0 = first.x
-    res = run(P, x0, settings, progress=progress)
+    res = run(P, x0, settings, progress=_tagged(progress, "full"))
     if first is not None:
         res.iterations = res.iterations + first.iterations
         res.evaluations = res.evaluations + first.evaluations

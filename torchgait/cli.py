@@ -173,8 +173,10 @@ def cmd_solve(args) -> int:
         bar = tqdm(total=batch[0].config.solver.max_iter, desc=f"batch {k + 1}/{len(batches)}",
                    unit="it", file=sys.stderr, dynamic_ncols=True) if tqdm else None
 
-        def progress(e, bar=bar):
+        def progress(e, bar=bar, k=k):
             if bar is not None:
+                bar.set_description(f"batch {k + 1}/{len(batches)} {e.get('phase', '')}".rstrip(),
+                                    refresh=False)
                 bar.n = e["iteration"]
                 bar.set_postfix(running=e["running"], worst=f"{e['worst_violation']:.2g}x tol",
                                 rho=f"{e['rho_median']:.0e}", refresh=False)
