@@ -110,8 +110,7 @@ def _lever_arms(skel: Skeleton) -> torch.Tensor:
     prismatic DOFs. Only used to scale the optimisation variables.
     """
     q = torch.zeros(1, 1, skel.n_dof, dtype=skel.dtype, device=skel.device)
-    from ..model.kinematics import forward_kinematics as fk
-    kin = fk(skel.select([0]), q)
+    kin = forward_kinematics(skel.select([0]), q)
     pos = torch.cat([kin.com_pos[0, 0], kin.point_pos[0, 0]])          # (S + P, 3)
     frame = torch.cat([skel.segment_frame, skel.point_frame]).tolist()
     parent = skel.dof_parent.tolist()
