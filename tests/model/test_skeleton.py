@@ -554,12 +554,7 @@ NON_FINITE = [
 
 @pytest.mark.parametrize("mutate, fragments", NON_FINITE, ids=[f.__name__[1:] for f, _ in NON_FINITE])
 def test_non_finite_numbers_rejected(kim_dict, mutate, fragments):
-    mutate(kim_dict)
-    with pytest.raises(ModelError) as info:
-        skeleton_from_dict(kim_dict)
-    msg = str(info.value)
-    for frag in fragments:
-        assert frag in msg, f"{frag!r} not in {msg!r}"
+    test_bad_dict_raises_model_error(kim_dict, mutate, fragments)
 
 
 def test_yaml_inf_in_file_rejected(tmp_path):

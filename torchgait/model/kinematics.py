@@ -66,6 +66,35 @@ def _cross(a, b):
     return torch.linalg.cross(a, b, dim=-1)
 
 
+# (id of a skeleton's dof_levels tuple, device) -> (that tuple, maps): the topology index maps
+# are the same for every call on one skeleton (and its scaled copies, which share the tuple),
+# so they are built once; keeping the tuple in the value keeps its id from being reused
+_LEVEL_MAPS: dict = {}
+
+
+def _level_maps(skel: Skeleton, device):
+    """Level index tensors on `device`, the parent's slot in the previous level for each
+    level's DOFs, and the permutation from level order back to DOF order."""
+    key = (id(skel.dof_levels), str(device))
+    hit = _LEVEL_MAPS.get(key)
+    if hit is not None and hit[0] is skel.dof_levels:
+        return hit[1]
+    D = skel.n_dof
+    slot = torch.empty(D, dtype=torch.long)
+    for lv in skel.dof_levels:
+        slot[lv.cpu()] = torch.arange(lv.numel())
+    parent = skel.dof_parent.cpu()
+    parent_slot = [None] + [slot[parent[lv.cpu()]].to(device) for lv in skel.dof_levels[1:]]
+    order = torch.cat([lv.cpu() for lv in skel.dof_levels])
+    inv = torch.empty(D, dtype=torch.long)
+    inv[order] = torch.arange(D)
+    maps = (tuple(lv.to(device) for lv in skel.dof_levels), parent_slot, inv.to(device))
+    if len(_LEVEL_MAPS) > 64:
+        _LEVEL_MAPS.clear()
+    _LEVEL_MAPS[key] = (skel.dof_levels, maps)
+    return maps
+
+
 def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None = None,
                        qdd: torch.Tensor | None = None) -> Kinematics:
     """Frames, joint centres, segment COMs and foot points, with time derivatives.
@@ -92,16 +121,11 @@ def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None 
     offset_all = skel.dof_offset.to(**opts)[:, None]          # (B|1, 1, D, 3)
     ptype = skel.dof_type.to(q.device)
 
+    levels, parent_slot, inv = _level_maps(skel, q.device)
+
     # per level outputs, in level order
     Rs, ps, vs, accs, ws, dws = [], [], [], [], [], []
-    index_in_level = torch.empty(D, dtype=torch.long)
-    level_of = torch.empty(D, dtype=torch.long)
-    for k, lv in enumerate(skel.dof_levels):
-        lv_cpu = lv.cpu()
-        index_in_level[lv_cpu] = torch.arange(len(lv_cpu))
-        level_of[lv_cpu] = k
-    for k, lv in enumerate(skel.dof_levels):
-        lv = lv.to(q.device)
+    for k, lv in enumerate(levels):
         n = lv.numel()
         axis = axis_all[lv]                                   # (n, 3)
         off = offset_all[:, :, lv]                            # (B|1, 1, n, 3)
@@ -112,7 +136,7 @@ def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None 
             Rp = torch.eye(3, **opts).expand(B, T, n, 3, 3)
             pp = vp = ap = wp = dwp = torch.zeros(B, T, n, 3, **opts)
         else:
-            idx = index_in_level[skel.dof_parent[lv.cpu()].cpu()].to(q.device)
+            idx = parent_slot[k]
             Rp, pp, vp, ap = (x.index_select(2, idx) for x in (Rs[-1], ps[-1], vs[-1], accs[-1]))
             wp, dwp = (x.index_select(2, idx) for x in (ws[-1], dws[-1]))
         a_w = (Rp @ axis[:, :, None])[..., 0]                 # (B, T, n, 3) world axis
@@ -136,10 +160,6 @@ def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None 
         dws.append(dw)
 
     # back to DOF order
-    order = torch.cat([lv.cpu() for lv in skel.dof_levels])
-    inv = torch.empty(D, dtype=torch.long)
-    inv[order] = torch.arange(D)
-    inv = inv.to(q.device)
     frame_rot = torch.cat(Rs, 2).index_select(2, inv)
     frame_pos, frame_vel, frame_acc, frame_omega, frame_alpha = (
         torch.cat(x, 2).index_select(2, inv) for x in (ps, vs, accs, ws, dws))
