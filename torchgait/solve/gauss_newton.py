@@ -34,6 +34,7 @@ class _LSQ:
         self.colors = None
 
     def cost_residuals(self, sub, ev) -> torch.Tensor:
+        """(B, M_c) residuals whose squares sum to the weighted cost / cost_scale."""
         w = sub.settings.cost_weights
         cs = self.s.cost_scale
         out = []
@@ -55,6 +56,7 @@ class _LSQ:
         return torch.cat(out, 1) if out else ev.t[:, :0]
 
     def residual(self, sub, x, lam, rho) -> torch.Tensor:
+        """F (B, M) at x (B, n) with multipliers lam (B, R) and weights rho (B,)."""
         ev = sub.evaluate(x)
         r = self.merit.residuals(ev)
         sr = rho.sqrt()[:, None]
