@@ -167,7 +167,7 @@ def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress
     return Solution(P, res, list(variants), x0, time.perf_counter() - t0)
 
 
-KINEMATIC_FAMILIES = ("contact_height", "contact_slip", "toe_target", "swing_clearance",
+KINEMATIC_FAMILIES = ("contact_height", "contact_slip", "contact_drift", "toe_target", "swing_clearance",
                       "joint_limits", "fca", "static_velocity", "static_acceleration", "duration")
 
 

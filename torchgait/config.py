@@ -72,6 +72,7 @@ REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # mirrors of torchgait.gait.constraints.FAMILIES / torchgait.gait.problem.COST_TERMS (no torch here)
 CONSTRAINT_FAMILIES = ("zmp", "fca", "joint_limits", "toe_target", "static_velocity",
                        "static_acceleration", "yaw", "friction", "contact_slip", "contact_height",
+                       "contact_drift",
                        "swing_clearance", "duration")
 COST_TERMS = ("utp", "joint_acceleration", "total_time")
 

@@ -212,3 +212,20 @@ def test_toe_target_and_static_ends():
     assert torch.allclose(r, v(0.1, 0, 0, 0.1, 0, 0)[None])
     qd = torch.arange(6, dtype=F64).reshape(1, 2, 3)
     assert C.static_ends(qd).tolist() == [[0, 1, 2, 3, 4, 5]]
+
+
+def test_contact_anchor_marks_the_start_of_each_contact_run():
+    c = torch.tensor([[1, 0], [1, 1], [0, 1], [1, 1], [1, 0]], dtype=torch.bool)
+    assert C.contact_anchor(c).tolist() == [[0, 0], [0, 1], [2, 1], [3, 1], [3, 4]]
+
+
+def test_contact_drift_is_displacement_since_touchdown():
+    # one point in contact at instants 1..3, sliding 2 mm per instant in x, lifting at 4
+    c = torch.tensor([[0], [1], [1], [1], [0]], dtype=torch.bool)
+    pos = torch.zeros(1, 5, 1, 3, dtype=torch.float64)
+    pos[0, :, 0, 0] = torch.tensor([5.0, 0.0, 0.002, 0.004, 9.0])
+    pos[0, :, 0, 1] = 0.3                        # a constant y gives no drift
+    r = C.contact_drift(pos, c, C.contact_anchor(c))
+    assert r.shape == (1, 5, 1, 2)
+    assert torch.allclose(r[0, :, 0, 0], torch.tensor([0.0, 0.0, 0.002, 0.004, 0.0], dtype=torch.float64))
+    assert r[..., 1].abs().max() == 0

@@ -34,6 +34,8 @@ FAMILIES = {
                        "(|F_t| - mu F_n) / body weight <= 0 (Eqs. 35-36; also F_n > 0)"),
     "contact_slip": Family("eq", "m/s", 1e-3, "in-plane velocity of contact points (Eq. 41)"),
     "contact_height": Family("eq", "m", 1e-3, "height of contact points above the surface"),
+    "contact_drift": Family("eq", "m", 1e-3,
+                            "in-plane displacement of a contact point since it touched down"),
     "swing_clearance": Family("ineq", "m", 1e-3, "points not in contact are not below the surface"),
     "duration": Family("ineq", "s", 1e-9, "stage durations >= d_min (held by construction)"),
 }
@@ -135,3 +137,31 @@ def contact_height(point_pos: torch.Tensor, contact: torch.Tensor) -> torch.Tens
 def swing_clearance(point_pos: torch.Tensor, contact: torch.Tensor) -> torch.Tensor:
     """-z <= 0 for points not in contact. point_pos: (B, N, P, 3) -> (B, N, P) [m]."""
     return -point_pos[..., 2] * (~contact)[None].to(point_pos.dtype)
+
+
+def contact_anchor(contact: torch.Tensor) -> torch.Tensor:
+    """(N, P) long: for each instant and point, the first instant of its current contact run.
+
+    contact: (N, P) bool, instants in time order. Off contact the instant itself.
+    """
+    N, P = contact.shape
+    idx = torch.arange(N, device=contact.device)[:, None].expand(N, P)
+    start = contact.clone()
+    start[1:] &= ~contact[:-1]                       # a run starts where contact begins
+    first = torch.where(start | ~contact, idx, torch.zeros_like(idx))
+    return torch.cummax(first, dim=0).values
+
+
+def contact_drift(point_pos: torch.Tensor, contact: torch.Tensor,
+                  anchor: torch.Tensor) -> torch.Tensor:
+    """In-plane displacement of points in contact since their touchdown, = 0.
+
+    Eq. 41 asks for zero velocity; at a finite set of samples that alone lets a stance foot
+    slide between them. Holding each contact point at the place where its contact run began
+    closes that gap (and is what "no slip" means for the stance foot as a whole).
+    point_pos: (B, N, P, 3) [m]; contact: (N, P) bool; anchor: (N, P) long from
+    `contact_anchor` -> (B, N, P, 2) [m], 0 off contact and at touchdown.
+    """
+    B, N, P, _ = point_pos.shape
+    ref = point_pos[..., :2].gather(1, anchor[None, :, :, None].expand(B, N, P, 2))
+    return (point_pos[..., :2] - ref) * contact[None, :, :, None].to(point_pos.dtype)

@@ -290,6 +290,8 @@ class GaitProblem:
             res["contact_slip"] = C.contact_slip(kin.point_vel, contact)
         if "contact_height" in fam:
             res["contact_height"] = C.contact_height(pts, contact)
+        if "contact_drift" in fam:
+            res["contact_drift"] = C.contact_drift(pts, contact, C.contact_anchor(contact))
         if "swing_clearance" in fam:
             res["swing_clearance"] = C.swing_clearance(pts, contact)
         if "duration" in fam:
