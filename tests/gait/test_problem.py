@@ -254,3 +254,41 @@ def test_bad_settings_raise():
 def test_bad_d_min_raises(skel):
     with pytest.raises(ValueError, match="d_min"):
         make_problem(skel, d_min=0.0)
+
+
+def test_cart_table_com_puts_the_point_mass_zmp_on_the_reference(skel):
+    # a ZMP reference that steps sideways and back: away from the ends (where the COM must be
+    # at rest) the cart-table ZMP of the fitted COM path follows it to a few millimetres
+    from torchgait import spline
+    from torchgait.gait.guess import _cart_table_com
+
+    P = make_problem(skel, slopes=(0.0, 0.2), settings=ProblemSettings(segments_per_stage=8))
+    d_stage = torch.full((2, P.G), 1.0, dtype=F64)
+    knots = P.knots(d_stage, torch.full((2, 4), 0.125, dtype=F64))
+    t, seg = spline.segment_sample_times(knots, 8, include_end=True)
+    T = float(knots[0, -3])
+    ref = torch.zeros(2, t.shape[1], 2, dtype=F64)
+    ref[..., 0] = 0.1 * torch.sin(torch.pi * t / T) ** 2
+    h = torch.full_like(t, 0.9)
+    c = _cart_table_com(knots, t, seg, ref, h, torch.zeros_like(t), P.gravity)
+    eye = torch.eye(knots.shape[1] - 2, dtype=F64)[None].expand(2, -1, -1).contiguous()
+    A0, _, A2 = spline.evaluate(eye, knots, t, seg)
+    ctrl = torch.linalg.lstsq(A0, c).solution
+    cdd = A2 @ ctrl
+    G = -P.gravity[:, 2]
+    zmp = c - (0.9 / G)[:, None, None] * (cdd - P.gravity[:, None, :2])
+    inner = (t[0] > 0.25 * T) & (t[0] < 0.75 * T)
+    assert (zmp - ref)[:, inner].abs().max() < 5e-3
+    # and the COM is at rest at both ends
+    assert torch.allclose(c[:, 0], c[:, 1], atol=1e-4)
+
+
+def test_balanced_guess_keeps_the_zmp_near_the_bos(skel):
+    # the cart-table plan brings the guess's ZMP within centimetres of every stage's BOS;
+    # the kinematic pelvis path alone leaves it tens of centimetres out
+    P = make_problem(skel, slopes=(0.0, 0.15), settings=ProblemSettings(segments_per_stage=6),
+                     x_final=[0.5, 0.0, 0.0])
+    vb = P.violations(P.evaluate(initial_guess(P)))["zmp"]
+    vk = P.violations(P.evaluate(initial_guess(P, balance=False)))["zmp"]
+    assert vb.max() < 0.02
+    assert (vb < 0.25 * vk).all()

@@ -24,6 +24,7 @@ import math
 import torch
 
 from .. import spline
+from ..model.kinematics import forward_kinematics, whole_body_com
 from .problem import GaitProblem
 
 
@@ -52,7 +53,9 @@ def _hermite(t: torch.Tensor, tk: torch.Tensor, vk: torch.Tensor) -> torch.Tenso
 
 
 def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: float = 1.0,
-                  lift: float = 0.05, heel_pitch: float = 0.35, fit_samples: int = 16) -> torch.Tensor:
+                  lift: float = 0.05, heel_pitch: float = 0.35, fit_samples: int = 16,
+                  arm_swing: float = 0.6, balance: bool = True,
+                  balance_passes: int = 3, pelvis_smoothing: float = 0.08) -> torch.Tensor:
     """Design vector x (B, n_var) of a walking-like motion for every variant.
 
     Args:
@@ -61,6 +64,11 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: f
             (raised to d_min where needed).
         lift: swing foot lift [m]. heel_pitch: rear foot pitch at toe-off [rad].
         fit_samples: dense samples per segment for the fit.
+        arm_swing: shoulder flexion per radian of opposite hip extension.
+        balance: plan the COM with the cart-table model so that the guess's ZMP stays near
+            a reference path inside the BOS (step 3b); False keeps the kinematic pelvis path.
+        balance_passes: pelvis corrections that make the multi-body COM follow the plan.
+        pelvis_smoothing: width [s] of the Gaussian kernel that smooths the pelvis height.
     """
     P, sk = problem, problem.skel
     B, G, D = P.B, P.G, P.D
@@ -148,52 +156,160 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: f
         wp_y.append(ymid)
     wp_t, wp_x, wp_y = (torch.stack(v, -1) for v in (wp_t, wp_x, wp_y))
     px, py = _hermite(tt, wp_t, wp_x), _hermite(tt, wp_t, wp_y)
-    # height: as high as both supporting legs reach with the knee slightly bent (so the
-    # pelvis bobs: lower in double support), never above a comfortable stance height
     leg = thigh + shank
-    pz = (ankle_h + 0.985 * leg - hip_off["l"][:, 2])[:, None].expand(B, M).clone()
-    for f, s_ in (("L", "l"), ("R", "r")):
-        support = torch.ones(M, dtype=torch.bool, device=sk.device)
-        for g, st in enumerate(stages):
-            if swing_of(st, f):
-                support &= stage_of != g
-        dxy2 = (ankle[f][..., 0] - px) ** 2 + (ankle[f][..., 1] - py - hip_off[s_][:, 1:2]) ** 2
-        z_f = ankle[f][..., 2] + torch.sqrt(((0.975 * leg[:, None]) ** 2 - dxy2).clamp(min=1e-4)) \
-            - hip_off[s_][:, 2:3]
-        pz = torch.where(support[None], torch.minimum(pz, z_f), pz)
 
-    q = torch.zeros(B, M, D, **opts)
-    q[..., di("pelvis_tx")], q[..., di("pelvis_ty")], q[..., di("pelvis_tz")] = px, py, pz
-    pelvis = torch.stack([px, py, pz], -1)
-    sgn = lambda name: float(sk.dof_axis[di(name)].sum())  # noqa: E731  (axes are +-unit)
-    for f, s in (("L", "l"), ("R", "r")):
-        d = ankle[f] - (pelvis + hip_off[s][:, None])
-        ell = torch.sqrt(d[..., 1] ** 2 + d[..., 2] ** 2)
-        alpha = torch.atan2(d[..., 1], -d[..., 2])           # rotation about +x
-        r = torch.sqrt(d[..., 0] ** 2 + ell ** 2).clamp(max=0.995 * (thigh + shank)[:, None])
-        a, b = thigh[:, None], shank[:, None]
-        cos_k = ((a ** 2 + b ** 2 - r ** 2) / (2 * a * b)).clamp(-1, 1)
-        flex = math.pi - torch.acos(cos_k)                   # knee flexion >= 0
-        theta_t = torch.atan2(-d[..., 0], ell)
-        gamma = torch.acos(((a ** 2 + r ** 2 - b ** 2) / (2 * a * r)).clamp(-1, 1))
-        th1 = theta_t - gamma                                # thigh pitch about +y
-        th2 = th1 + flex                                     # shank pitch about +y
-        q[..., di(f"hip_abduction_{s}")] = alpha / sgn(f"hip_abduction_{s}")
-        q[..., di(f"hip_extension_{s}")] = th1
-        q[..., di(f"knee_extension_{s}")] = -flex
-        q[..., di(f"ankle_plantarflexion_{s}")] = pitch[f] - th2
-        q[..., di(f"toe_extension_{s}")] = pitch[f]
-        q[..., di(f"ankle_inversion_{s}")] = -alpha / sgn(f"ankle_inversion_{s}")
-    # arms swing opposite to the legs; elbows slightly bent
-    q[..., di("shoulder_flexion_r")] = -0.6 * q[..., di("hip_extension_l")]
-    q[..., di("shoulder_flexion_l")] = -0.6 * q[..., di("hip_extension_r")]
-    q[..., di("elbow_flexion_r")] = 0.25
-    q[..., di("elbow_flexion_l")] = 0.25
-    q[..., di("shoulder_abduction_r")] = 0.05
-    q[..., di("shoulder_abduction_l")] = 0.05
+    def pose(px: torch.Tensor, py: torch.Tensor, smooth_pelvis: bool) -> torch.Tensor:
+        """Joint angles (B, M, D) with the pelvis at (px, py) (B, M) and the feet on their paths."""
+        # height: as high as both supporting legs reach with the knee slightly bent (so the
+        # pelvis bobs: lower in double support), never above a comfortable stance height
+        pz = (ankle_h + 0.985 * leg - hip_off["l"][:, 2])[:, None].expand(B, M).clone()
+        for f, s_ in (("L", "l"), ("R", "r")):
+            support = torch.ones(M, dtype=torch.bool, device=sk.device)
+            for g, st in enumerate(stages):
+                if swing_of(st, f):
+                    support &= stage_of != g
+            dxy2 = (ankle[f][..., 0] - px) ** 2 + (ankle[f][..., 1] - py - hip_off[s_][:, 1:2]) ** 2
+            z_f = ankle[f][..., 2] + torch.sqrt(((0.975 * leg[:, None]) ** 2 - dxy2).clamp(min=1e-4)) \
+                - hip_off[s_][:, 2:3]
+            pz = torch.where(support[None], torch.minimum(pz, z_f), pz)
+        if smooth_pelvis:
+            # the reach-limited height has kinks (large vertical accelerations, which move
+            # the ZMP): smooth it with a Gaussian kernel in time, staying below the reach
+            W = torch.exp(-0.5 * ((tt[:, :, None] - tt[:, None, :]) / pelvis_smoothing) ** 2)
+            W = W / W.sum(-1, keepdim=True)
+            reach = pz
+            for _ in range(4):
+                pz = (W @ torch.minimum(pz, reach)[..., None])[..., 0]
+
+        q = torch.zeros(B, M, D, **opts)
+        q[..., di("pelvis_tx")], q[..., di("pelvis_ty")], q[..., di("pelvis_tz")] = px, py, pz
+        pelvis = torch.stack([px, py, pz], -1)
+        sgn = lambda name: float(sk.dof_axis[di(name)].sum())  # noqa: E731  (axes are +-unit)
+        for f, s in (("L", "l"), ("R", "r")):
+            d = ankle[f] - (pelvis + hip_off[s][:, None])
+            ell = torch.sqrt(d[..., 1] ** 2 + d[..., 2] ** 2)
+            alpha = torch.atan2(d[..., 1], -d[..., 2])           # rotation about +x
+            r = torch.sqrt(d[..., 0] ** 2 + ell ** 2).clamp(max=0.995 * (thigh + shank)[:, None])
+            a, b = thigh[:, None], shank[:, None]
+            cos_k = ((a ** 2 + b ** 2 - r ** 2) / (2 * a * b)).clamp(-1, 1)
+            flex = math.pi - torch.acos(cos_k)                   # knee flexion >= 0
+            theta_t = torch.atan2(-d[..., 0], ell)
+            gamma = torch.acos(((a ** 2 + r ** 2 - b ** 2) / (2 * a * r)).clamp(-1, 1))
+            th1 = theta_t - gamma                                # thigh pitch about +y
+            th2 = th1 + flex                                     # shank pitch about +y
+            q[..., di(f"hip_abduction_{s}")] = alpha / sgn(f"hip_abduction_{s}")
+            q[..., di(f"hip_extension_{s}")] = th1
+            q[..., di(f"knee_extension_{s}")] = -flex
+            q[..., di(f"ankle_plantarflexion_{s}")] = pitch[f] - th2
+            q[..., di(f"toe_extension_{s}")] = pitch[f]
+            q[..., di(f"ankle_inversion_{s}")] = -alpha / sgn(f"ankle_inversion_{s}")
+        # arms swing opposite to the legs; elbows slightly bent
+        q[..., di("shoulder_flexion_r")] = -arm_swing * q[..., di("hip_extension_l")]
+        q[..., di("shoulder_flexion_l")] = -arm_swing * q[..., di("hip_extension_r")]
+        q[..., di("elbow_flexion_r")] = 0.25
+        q[..., di("elbow_flexion_l")] = 0.25
+        q[..., di("shoulder_abduction_r")] = 0.05
+        q[..., di("shoulder_abduction_l")] = 0.05
+        return q
+
+    q = pose(px, py, balance)
+    if balance:
+        # cart-table (linear inverted pendulum) plan of the whole-body COM whose ZMP follows
+        # a reference inside every stage's BOS; the pelvis is then moved until the
+        # multi-body COM of the posture follows that plan
+        kin = forward_kinematics(sk, q)
+        com = whole_body_com(sk, kin)[0]                                    # (B, M, 3)
+        p_ref = _zmp_reference(P, kin.point_pos, tt, stage_of, T_stage)     # (B, M, 2)
+        zc = fit_control_points(knots, tt, seg, com[..., 2:])
+        _, _, zdd = spline.evaluate(zc, knots, tt, seg)
+        target = _cart_table_com(knots, tt, seg, p_ref, com[..., 2], zdd[..., 0], P.gravity)
+        for _ in range(balance_passes):
+            px = px + (target[..., 0] - com[..., 0])
+            py = py + (target[..., 1] - com[..., 1])
+            q = pose(px, py, balance)
+            com = whole_body_com(sk, forward_kinematics(sk, q))[0]
 
     ctrl = fit_control_points(knots, tt, seg, q, static_ends=True)
     return P.pack(ctrl, d_stage, d_outer)
+
+
+def _interp(t: torch.Tensor, tk: torch.Tensor, vk: torch.Tensor) -> torch.Tensor:
+    """Piecewise-linear interpolation. t (B, M), tk (B, K) nondecreasing, vk (B, K, C) -> (B, M, C)."""
+    idx = torch.searchsorted(tk.contiguous(), t.contiguous(), right=True).clamp(1, tk.shape[1] - 1)
+    t0, t1 = tk.gather(1, idx - 1), tk.gather(1, idx)
+    s = ((t - t0) / (t1 - t0).clamp(min=1e-9)).clamp(0, 1)[..., None]
+    C = vk.shape[-1]
+    v0 = vk.gather(1, (idx - 1)[..., None].expand(-1, -1, C))
+    v1 = vk.gather(1, idx[..., None].expand(-1, -1, C))
+    return v0 + s * (v1 - v0)
+
+
+def _zmp_reference(P: GaitProblem, points: torch.Tensor, tt: torch.Tensor, stage_of: torch.Tensor,
+                   T_stage: torch.Tensor) -> torch.Tensor:
+    """A ZMP path (B, M, 2) inside every stage's BOS, at the dense times tt (B, M).
+
+    points: (B, M, P, 3) foot points of the guess. In single support the reference sits at
+    the centroid of the stance foot's contact points; in double support it moves linearly
+    from the last stance foot to the next; a walk that starts (ends) in double support
+    starts (ends) at rest midway between the two feet.
+    """
+    contact = P.plan.contact.to(points.device)                  # (G, P)
+    foot = torch.tensor([n[0] == "L" for n in P.skel.point_names], device=points.device)
+    stages = P.plan.stages
+    G = len(stages)
+
+    def centroid(g: int, side: str) -> torch.Tensor:            # (B, 2) at the stage's middle
+        sel = contact[g] & (foot if side == "L" else ~foot)
+        j = int((stage_of == g).nonzero()[(stage_of == g).sum() // 2])
+        return points[:, j, sel, :2].mean(1)
+
+    wt, wv = [], []
+    for g, s in enumerate(stages):
+        if s.endswith("SS"):
+            c = centroid(g, s[0])
+            wt += [T_stage[:, g], T_stage[:, g + 1]]
+            wv += [c, c]
+        elif g == 0 or g == G - 1:
+            c = 0.5 * (centroid(g, "L") + centroid(g, "R"))
+            wt.append(T_stage[:, 0] if g == 0 else T_stage[:, G])
+            wv.append(c)
+    return _interp(tt, torch.stack(wt, 1), torch.stack(wv, 1))
+
+
+def _cart_table_com(knots: torch.Tensor, t: torch.Tensor, segment: torch.Tensor,
+                    p_ref: torch.Tensor, height: torch.Tensor, height_acc: torch.Tensor,
+                    gravity: torch.Tensor, smooth: float = 1e-6) -> torch.Tensor:
+    """Horizontal COM path (B, M, 2) at rest at both ends whose point-mass ZMP follows p_ref.
+
+    With the COM at height z(t) above the ground, vertical acceleration z'', and gravity
+    g = (g_x, g_y, -G) in the ground frame, the ZMP of a point mass is
+        p = c - z (c'' - g_xy) / (G + z''),
+    which is linear in the horizontal path c once z is fixed. c is a cubic B-spline on the
+    problem's knots with c' = c'' = 0 at both ends; its control points solve
+        min sum_t |(G + z'') c - z c'' - (G + z'') p_ref + z g_xy|^2
+    on the samples t (B, M). knots (B, K), segment (M,), height / height_acc (B, M) [m, m/s^2],
+    gravity (B, 3).
+    """
+    B, M, _ = p_ref.shape
+    n_ctrl = knots.shape[1] - 2
+    n_seg = n_ctrl - 3
+    eye = torch.eye(n_ctrl, dtype=p_ref.dtype, device=p_ref.device)
+    basis = eye[None].expand(B, -1, -1).contiguous()
+    A0, _, A2 = spline.evaluate(basis, knots, t, segment)       # (B, M, n_ctrl)
+    a = (-gravity[:, 2:3] + height_acc)[..., None]               # (B, M, 1)
+    z = height[..., None]
+    rows = [a * A0 - z * A2]
+    rhs = [a * p_ref - z * gravity[:, None, :2]]
+    te = torch.stack([knots[:, 2], knots[:, n_seg + 2]], -1)
+    _, E1, E2 = spline.evaluate(basis, knots, te, torch.tensor([0, n_seg - 1], device=t.device))
+    w = 1e3 * M ** 0.5
+    rows += [w * E1, w * E2]
+    rhs += [torch.zeros(B, 2, 2, dtype=p_ref.dtype, device=p_ref.device)] * 2
+    A, y = torch.cat(rows, 1), torch.cat(rhs, 1)
+    Dm = eye[2:] - 2 * eye[1:-1] + eye[:-2]
+    lhs = A.transpose(1, 2) @ A + smooth * M * (Dm.T @ Dm)[None]
+    c = torch.linalg.solve(lhs, A.transpose(1, 2) @ y)          # (B, n_ctrl, 2)
+    return A0 @ c
 
 
 def fit_control_points(knots: torch.Tensor, t: torch.Tensor, segment: torch.Tensor,
