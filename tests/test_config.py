@@ -100,9 +100,9 @@ def test_defaults_as_documented():
     d = cfg.discretization
     assert (d.segments_per_stage, d.samples_per_segment, d.tolerances) == (6, 1, {})
     s = cfg.solver
-    assert (s.method, s.inner, s.kinematic_phase, s.rho_init, s.rho_growth, s.rho_max,
-            s.max_outer, s.max_inner, s.max_iter, s.max_evals, s.history, s.warm_start) == (
-        "al", "lm", True, 10.0, 4.0, 1e9, 30, 20, 300, 600, 30, None)
+    assert (s.method, s.inner, s.kinematic_phase, s.feasibility_phase, s.rho_init, s.rho_growth,
+            s.rho_max, s.max_outer, s.max_inner, s.max_iter, s.max_evals, s.history,
+            s.warm_start) == ("al", "lm", False, True, 10.0, 4.0, 1e9, 30, 20, 300, 600, 30, None)
     o = cfg.output
     assert (o.rate_hz, o.usd, o.plots, o.gif) == (100.0, "usda", True, True)
     assert (cfg.run.dtype, cfg.run.device, cfg.run.batch_size) == ("float64", "cpu", 64)

@@ -50,6 +50,7 @@ def problem_settings(cfg: RunConfig) -> ProblemSettings:
 def solver_settings(cfg: RunConfig) -> SolverSettings:
     s = cfg.solver
     return SolverSettings(method=s.method, inner=s.inner, kinematic_phase=s.kinematic_phase,
+                          feasibility_phase=s.feasibility_phase,
                           rho_init=s.rho_init, rho_growth=s.rho_growth,
                           rho_max=s.rho_max, max_outer=s.max_outer, max_inner=s.max_inner,
                           max_iter=s.max_iter, max_evals=s.max_evals, history=s.history)
@@ -177,29 +178,60 @@ def _tagged(progress, phase: str):
     return lambda e: progress({**e, "phase": phase})
 
 
-def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, progress=None):
-    """Optionally a kinematic phase (kinematic families only), then the full problem.
+def _phase_problem(P: GaitProblem, **changes) -> GaitProblem:
+    return GaitProblem(P.skel, P.plan, P.gravity, P.x_init, P.x_final, P.mu, P.d_min,
+                       P.y_max, replace(P.settings, **changes))
 
-    The kinematic phase turns the task-space guess into a motion whose stance feet really
-    stand still; the dynamic families (ZMP, yaw, friction) are then added. Iterations and
-    evaluations of both phases are summed in the result.
+
+def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, progress=None):
+    """The solve in up to three phases, each starting where the last one ended.
+
+    kinematic (settings.kinematic_phase): the kinematic families alone;
+    feasibility (settings.feasibility_phase): every family, no cost: a nonlinear
+        least-squares problem whose solution is a motion that meets the constraints;
+    full: the cost under every constraint (augmented Lagrangian).
+    The cost pulls a motion away from the constraints much less from a feasible start than
+    from a guess. Iterations, evaluations and wall time of all phases are summed; the status
+    is the full phase's. A variant whose full phase ends worse than tolerance while its
+    feasibility phase had met it gets the feasible motion back (status `max_iter`: feasible,
+    not optimal), so nothing the solver found is lost.
     """
     from .solve.gauss_newton import solve_batch_lm
 
     run = solve_batch_lm if settings.inner == "lm" else solve_batch
-    first = None
+    done = []
     if settings.kinematic_phase:
         kin = tuple(f for f in P.settings.families if f in KINEMATIC_FAMILIES)
-        Pk = GaitProblem(P.skel, P.plan, P.gravity, P.x_init, P.x_final, P.mu, P.d_min,
-                         P.y_max, replace(P.settings, families=kin))
-        first = run(Pk, x0, settings, progress=_tagged(progress, "kinematic"))
-        x0 = first.x
+        done.append(run(_phase_problem(P, families=kin), x0, settings,
+                        progress=_tagged(progress, "kinematic")))
+        x0 = done[-1].x
+    feas = None
+    if settings.feasibility_phase:
+        feas = run(_phase_problem(P, cost_weights={}), x0, settings,
+                   progress=_tagged(progress, "feasibility"))
+        done.append(feas)
+        x0 = feas.x
     res = run(P, x0, settings, progress=_tagged(progress, "full"))
-    if first is not None:
-        res.iterations = res.iterations + first.iterations
-        res.evaluations = res.evaluations + first.evaluations
-        res.wall_time += first.wall_time
+    for r in done:
+        res.iterations = res.iterations + r.iterations
+        res.evaluations = res.evaluations + r.evaluations
+        res.wall_time += r.wall_time
+    if feas is not None:
+        _keep_feasible(P, res, feas)
     return res
+
+
+def _keep_feasible(P: GaitProblem, res, feas) -> None:
+    """Where the full phase lost the feasibility that the feasibility phase had reached."""
+    worst = torch.stack([v / P.settings.tol(k) for k, v in res.violation.items()]).max(0).values
+    for b, (st_f, st) in enumerate(zip(feas.status, res.status, strict=True)):
+        if st_f == "converged" and st != "converged" and float(worst[b]) > 1.0:
+            res.x[b] = feas.x[b]
+            res.status[b] = "max_iter"
+    with torch.no_grad():
+        ev = P.evaluate(res.x)
+        res.violation = P.violations(ev)
+        res.cost = P.weighted_cost(ev)
 
 
 def solve(config: RunConfig, **kw) -> Solution:

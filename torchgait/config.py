@@ -210,7 +210,8 @@ class SolverSection:
 
     method: str = "al"
     inner: str = "lm"
-    kinematic_phase: bool = True
+    kinematic_phase: bool = False
+    feasibility_phase: bool = True
     rho_init: float = 10.0
     rho_growth: float = 4.0
     rho_max: float = 1.0e9
@@ -498,6 +499,7 @@ _SCHEMA: dict[str, Any] = {
         "method": _choice("al", "penalty"),
         "inner": _choice("lm", "lbfgs"),
         "kinematic_phase": _bool,
+        "feasibility_phase": _bool,
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),
         "rho_max": _POSITIVE,

@@ -45,6 +45,10 @@ class ProblemSettings:
     dof_scale: "lever" optimises control points multiplied by a typical lever arm of each
         coordinate (about how far 1 rad of it moves the body's points, in m), so that a unit
         step means a similar displacement for every coordinate; "none" uses raw units.
+    inertia_scale: factor on the segment accelerations in the ZMP, yaw and friction wrench
+        (Eqs. 1-8): 1 is the paper's dynamics, 0 the quasi-static walk in which the ZMP is the
+        COM's projection along gravity. Values in between give the homotopy of the solver's
+        feasibility phase (solve/penalty.py SolverSettings.homotopy).
     """
 
     segments_per_stage: int = 6
@@ -54,6 +58,7 @@ class ProblemSettings:
     families: tuple = tuple(C.FAMILIES)
     static_ends: str = "exact"
     dof_scale: str = "lever"
+    inertia_scale: float = 1.0
 
     def __post_init__(self):
         for k in ("segments_per_stage", "samples_per_segment"):
@@ -65,6 +70,8 @@ class ProblemSettings:
                 raise ValueError(f"cost_weights.{k}: unknown cost term; allowed {list(COST_TERMS)}")
             if not w >= 0:
                 raise ValueError(f"cost_weights.{k} = {w!r}: must be >= 0")
+        if not 0.0 <= self.inertia_scale <= 1.0:
+            raise ValueError(f"inertia_scale = {self.inertia_scale!r}: must be in [0, 1]")
         if self.static_ends not in ("exact", "constraint"):
             raise ValueError(f"static_ends = {self.static_ends!r}: allowed 'exact' or 'constraint'")
         if self.dof_scale not in ("lever", "none"):
@@ -263,7 +270,8 @@ class GaitProblem:
         s = self.settings
         q, qd, qdd = spline.evaluate(ctrl, knots, t, segment)
         kin = forward_kinematics(self.skel, q, qd, qdd)
-        w = igf_wrench(self.skel.segment_mass, kin.com_pos, kin.com_acc, self.gravity)
+        acc = kin.com_acc if s.inertia_scale == 1.0 else s.inertia_scale * kin.com_acc
+        w = igf_wrench(self.skel.segment_mass, kin.com_pos, acc, self.gravity)
         m = self.skel.segment_mass[:, None, :, None]
         com = (m * kin.com_pos).sum(2) / m.sum(2)
         pts = kin.point_pos

@@ -19,6 +19,7 @@ problem from a dense Jacobian). This cuts the tangents from n (~1300) to ~200.
 from __future__ import annotations
 
 import time
+import warnings
 
 import torch
 
@@ -134,11 +135,15 @@ class _LSQ:
         M, n = self.pattern.shape
         idx = torch.stack([r, c])
         JtJ, g = [], []
-        for b in range(x.shape[0]):
-            Js = torch.sparse_coo_tensor(idx, vals[:, b], (M, n), check_invariants=False).coalesce()
-            Jt = Js.t().coalesce()
-            JtJ.append(torch.sparse.mm(Jt, Js).to_dense())
-            g.append(torch.sparse.mm(Jt, F[b][:, None])[:, 0])
+        with warnings.catch_warnings():
+            # sparse.mm goes through CSR internally, which announces itself as beta
+            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+            for b in range(x.shape[0]):
+                Js = torch.sparse_coo_tensor(idx, vals[:, b], (M, n),
+                                             check_invariants=False).coalesce()
+                Jt = Js.t().coalesce()
+                JtJ.append(torch.sparse.mm(Jt, Js).to_dense())
+                g.append(torch.sparse.mm(Jt, F[b][:, None])[:, 0])
         return F, torch.stack(JtJ), torch.stack(g)
 
 def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = None,

@@ -40,7 +40,9 @@ class SolverSettings:
     inner: the inner solver, "lm" (batched Levenberg-Marquardt on the merit as least
         squares, solve/gauss_newton.py) or "lbfgs" (batched L-BFGS, solve/lbfgs.py).
     kinematic_phase: first solve the kinematic families alone (contacts, toe targets,
-        limits, foot collision), then everything from there.
+        limits, foot collision), then go on from there.
+    feasibility_phase: then solve every constraint family with the cost switched off (a
+        nonlinear least-squares feasibility problem), then the full problem from there.
     rho_init, rho_growth, rho_max: penalty weight schedule (per variant).
     feas_reduction: rho grows unless the worst violation fell below this fraction of the last.
     max_outer: multiplier / weight updates per variant. max_inner: inner iterations per update
@@ -58,7 +60,8 @@ class SolverSettings:
 
     method: str = "al"
     inner: str = "lm"
-    kinematic_phase: bool = True
+    kinematic_phase: bool = False
+    feasibility_phase: bool = True
     rho_init: float = 10.0
     rho_growth: float = 4.0
     rho_max: float = 1e9
