@@ -1,8 +1,9 @@
-"""The `torchgait` command: solve, plot, export-usd, model.
+"""The `torchgait` command: solve, dataset, plot, export-usd, model.
 
 The CLI only wires a config to the solver and the exporters. Bad input (config,
-model or results files) ends with one message and exit code 2; a solve in which
-some variant did not converge ends with exit code 1 and says which.
+model or results files; a dataset directory of another config) ends with one message
+and exit code 2; a solve or dataset in which some variant did not converge ends with
+exit code 1 and says which (a dataset is complete all the same).
 """
 
 from __future__ import annotations
@@ -213,6 +214,76 @@ def cmd_solve(args) -> int:
     return EXIT_OK
 
 
+# --------------------------------------------------------------------------- dataset
+def cmd_dataset(args) -> int:
+    import time
+    from dataclasses import replace
+
+    from .config import ConfigError, expand_variants, load_config, with_overrides
+
+    t0 = time.perf_counter()
+    try:
+        cfg = load_config(args.config)
+        cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size)
+        n_variants = len(expand_variants(cfg))
+    except ConfigError as e:
+        return _err(str(e))
+    if args.keep_shards:
+        cfg = replace(cfg, dataset=replace(cfg.dataset, keep_shards=True))
+    import torch
+
+    from .export.dataset import DatasetError, build_dataset
+    from .model import ModelError
+
+    if cfg.run.device.startswith("cuda") and not torch.cuda.is_available():
+        return _err(f"run.device = {cfg.run.device!r}: CUDA is not available on this machine "
+                    "(use --device cpu)")
+    backend = args.backend or cfg.dataset.backend
+    out_dir = Path(args.out or Path("runs") / cfg.name)
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        tqdm = None
+    bar = tqdm(total=n_variants, desc=f"dataset {cfg.name}", unit="variant", file=sys.stderr,
+               dynamic_ncols=True) if tqdm else None
+    def progress(shard, batch):
+        def cb(e):
+            if bar is not None:
+                bar.set_postfix(shard=shard, phase=e.get("phase", ""), it=e["iteration"],
+                                running=e["running"], worst=f"{e['worst_violation']:.2g}x tol",
+                                refresh=True)
+        return cb
+
+    def on_plan(n_kept, n_todo):
+        if bar is not None and n_kept:
+            bar.update(n_kept)
+
+    def on_batch(marker):
+        if bar is not None:
+            bar.update(len(marker["variants"]))
+
+    try:
+        report = build_dataset(cfg, out_dir, backend=backend, overwrite=args.overwrite,
+                               progress=progress if backend == "local" else None,
+                               on_plan=on_plan, on_batch=on_batch)
+    except (DatasetError, ModelError) as e:
+        if bar is not None:
+            bar.close()
+        return _err(str(e))
+    if bar is not None:
+        bar.n = report.n_variants
+        bar.close()
+    if report.n_skipped:
+        print(f"{report.n_skipped} variant(s) were already in {out_dir}: kept")
+    for k in ("h5", "csv", "parquet", "card"):
+        if k in report.files:
+            print(f"wrote {report.files[k]}")
+    counts = ", ".join(f"{s} {n}" for s, n in report.counts.items())
+    print(f"dataset {cfg.name}: {report.n_variants} variants ({report.n_solved} solved now, "
+          f"{report.n_skipped} kept) in {time.perf_counter() - t0:.1f} s: {counts}")
+    return EXIT_OK if report.counts.get("converged", 0) == report.n_variants else EXIT_NOT_CONVERGED
+
+
 # --------------------------------------------------------------------------- plot / usd
 def _load_results(path):
     import numpy as np
@@ -275,6 +346,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true",
                    help="solve variants again even if converged results exist in --out")
     s.set_defaults(func=cmd_solve)
+    d = sub.add_parser("dataset", help="solve a sweep into one resumable dataset (HDF5 + index)",
+                       description="Solve every variant of CONFIG in batches and write one "
+                       "dataset to --out: dataset.h5 (one group per variant), index.csv "
+                       "(+ index.parquet with pyarrow) and the card DATASET.md. Rerunning the "
+                       "same command after an interruption (even kill -9) continues where it "
+                       "stopped. Exit code 0: every variant converged; 1: the dataset is "
+                       "written but some variants did not converge (their status is in the "
+                       "index); 2: bad input, or --out holds a dataset of another config.")
+    d.add_argument("config", help="YAML config with a sweep, e.g. "
+                   "configs/dataset_slopes_anthropometry.yaml")
+    d.add_argument("--out", help="dataset folder [runs/NAME]")
+    d.add_argument("--backend", choices=["local", "ray"],
+                   help="local: in this process; ray: Ray tasks on the cluster at "
+                   "dataset.ray_address / RAY_ADDRESS, else a local Ray [dataset.backend]")
+    d.add_argument("--device", help="cpu | cuda | cuda:N (overrides run.device)")
+    d.add_argument("--dtype", choices=["float32", "float64"], help="overrides run.dtype")
+    d.add_argument("--batch-size", type=int, help="variants per batched solve and per shard "
+                   "(run.batch_size; may change between reruns)")
+    d.add_argument("--keep-shards", action="store_true",
+                   help="keep DIR/shards after the merge (dataset.keep_shards)")
+    d.add_argument("--overwrite", action="store_true",
+                   help="discard the dataset in --out (of any config) and start again")
+    d.set_defaults(func=cmd_dataset)
     pl = sub.add_parser("plot", help="draw the paper's figures from a results.npz")
     pl.add_argument("results", help="results.npz")
     pl.add_argument("--out", help="folder for the PNGs [next to the file, plots/]")

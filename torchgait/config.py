@@ -16,6 +16,8 @@ dataclass field below. Sections and what they hold:
     solver          method (al | penalty), penalty schedule, budgets, warm_start
     output          rate_hz, usd (usda | usdc | none), plots, gif
     run             dtype, device, batch_size
+    dataset         backend (local | ray), ray_address, ray_num_cpus, keep_shards:
+                    how `torchgait dataset` runs (not what it computes)
     sweep           {axis: [values]}: a grid of variants (see `expand_variants`)
 
 Validation happens once, here, and every error is a `ConfigError` whose message
@@ -63,8 +65,8 @@ import yaml
 __all__ = [
     "ConfigError", "AnthropometrySection", "ModelSection", "PlanSection", "SurfaceSection",
     "GaitSection", "CostSection", "DiscretizationSection", "SolverSection", "OutputSection",
-    "RunSection", "RunConfig", "Variant", "SWEEP_ALIASES", "load_config", "config_from_dict",
-    "expand_variants", "with_overrides",
+    "RunSection", "DatasetSection", "RunConfig", "Variant", "SWEEP_ALIASES", "load_config",
+    "config_from_dict", "expand_variants", "with_overrides",
 ]
 
 REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -241,6 +243,21 @@ class RunSection:
 
 
 @dataclass(frozen=True)
+class DatasetSection:
+    """How `torchgait dataset` runs; none of it changes the data written.
+
+    backend: local (in-process) | ray. ray_address: a Ray cluster's address (None = the
+    RAY_ADDRESS environment variable, else a local Ray). ray_num_cpus: CPUs of a local Ray
+    (None = the machine's cores). keep_shards: keep DIR/shards after the final merge.
+    """
+
+    backend: str = "local"
+    ray_address: str | None = None
+    ray_num_cpus: int | None = None
+    keep_shards: bool = False
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """A validated run. sweep: {axis as written: [normalised values]} ({} = no sweep).
 
@@ -257,6 +274,7 @@ class RunConfig:
     solver: SolverSection = field(default_factory=SolverSection)
     output: OutputSection = field(default_factory=OutputSection)
     run: RunSection = field(default_factory=RunSection)
+    dataset: DatasetSection = field(default_factory=DatasetSection)
     sweep: dict[str, list] = field(default_factory=dict)
     path: Path | None = None
     model_path: Path | None = None
@@ -378,6 +396,21 @@ def _vec3(unit="m"):
 
     check.component = component  # what a sweep of one component (end_toe[0]) must be
     return check
+
+
+def _opt_int(ge=1):
+    inner = _int(ge)
+
+    def check(ctx, key, v):
+        return None if v is None else inner(ctx, key, v)
+
+    return check
+
+
+def _opt_str(ctx, key, v):
+    if v is not None and (not isinstance(v, str) or not v.strip()):
+        ctx.fail(key, v, "must be a non-empty string or null")
+    return v
 
 
 def _device(ctx, key, v):
@@ -518,6 +551,12 @@ _SCHEMA: dict[str, Any] = {
         "device": _device,
         "batch_size": _int(1),
     },
+    "dataset": {
+        "backend": _choice("local", "ray"),
+        "ray_address": _opt_str,
+        "ray_num_cpus": _opt_int(1),
+        "keep_shards": _bool,
+    },
 }
 _SECTIONS = tuple(_SCHEMA)
 _TOP_KEYS = ("name", *_SECTIONS, "sweep")
@@ -525,7 +564,7 @@ _CLASSES = {
     "model": ModelSection, "model.anthropometry": AnthropometrySection, "plan": PlanSection,
     "surface": SurfaceSection, "gait": GaitSection, "cost": CostSection,
     "discretization": DiscretizationSection, "solver": SolverSection, "output": OutputSection,
-    "run": RunSection,
+    "run": RunSection, "dataset": DatasetSection,
 }
 
 
