@@ -189,3 +189,16 @@ def test_a_solve_that_raises_is_recorded_as_error(tmp_path, tiny_config, monkeyp
         with pytest.raises(KeyError, match="status error"):
             ds.variant(TINY_NAMES[0])["q"]
     assert "error 3" in (tmp_path / "ds" / "DATASET.md").read_text()
+
+
+def test_plot_script_draws_the_metrics(local_dataset, tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("plot_dataset", ROOT / "scripts" /
+                                                  "plot_dataset.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, _ = local_dataset
+    png = tmp_path / "m.png"
+    assert mod.main([str(out), "--out", str(png)]) == 0
+    assert png.stat().st_size > 20_000
