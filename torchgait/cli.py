@@ -270,6 +270,12 @@ def cmd_dataset(args) -> int:
         if bar is not None:
             bar.close()
         return _err(str(e))
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        print(f"torchgait: interrupted; the finished batches are kept in {out_dir}/shards: "
+              "run the same command again to continue", file=sys.stderr)
+        return 130
     if bar is not None:
         bar.n = report.n_variants
         bar.close()

@@ -202,3 +202,17 @@ def test_plot_script_draws_the_metrics(local_dataset, tmp_path):
     png = tmp_path / "m.png"
     assert mod.main([str(out), "--out", str(png)]) == 0
     assert png.stat().st_size > 20_000
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("sweep: {slop: [0.0, 0.1]}\n", "sweep.slop"),
+    ("dataset: {backend: spark}\n", "dataset.backend = 'spark'"),
+    ("dataset: {ray_num_cpus: 0}\n", "dataset.ray_num_cpus"),
+])
+def test_bad_input_exits_2_naming_the_key(tmp_path, capsys, text, needle):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(text)
+    code = main(["dataset", str(cfg), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE and needle in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
