@@ -4,7 +4,7 @@
 #   torchgait dataset configs/dataset_slopes_anthropometry.yaml --out runs/dataset_slopes_anthropometry
 #   python scripts/plot_dataset.py runs/dataset_slopes_anthropometry
 #
-# The budgets below are a QUICK PASS (about 10 minutes on 2 CPU cores for all 210): a
+# The budgets below are a QUICK PASS (3.5 minutes for all 210 on one CPU thread): a
 # coarse spline (2 segments per stage) and a few solver iterations, so no variant ends
 # converged; the dataset records each variant's status. For walks that reach the
 # constraints' tolerances, raise discretization.segments_per_stage to 6 and the solver

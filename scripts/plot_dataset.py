@@ -81,9 +81,11 @@ def main(argv=None) -> int:
     axes[0, 0].legend(title="stature", fontsize=8, title_fontsize=8)
     status = ", ".join(f"{s} {c}" for s, c in counts.items())
     others = [p for p in ("body_mass",) if p in view.columns]
-    fig.suptitle(f"{name}: {n} variants ({status}); line = mean over "
-                 f"{', '.join(others) or 'the other parameters'}, band = its range",
-                 fontsize=10)
+    title = (f"{name}: {n} variants ({status}); line = mean over "
+             f"{', '.join(others) or 'the other parameters'}, band = its range")
+    if not counts.get("converged"):
+        title += "\nno variant converged: these are the solver's unconverged walks"
+    fig.suptitle(title, fontsize=10)
     base = Path(args.dataset)
     base = base.parent if base.suffix == ".h5" else base
     out = Path(args.out) if args.out else base / "metrics_vs_slope_stature.png"
