@@ -87,7 +87,7 @@ ARRAY_DOCS = {
 # index columns that are not parameters or gait metrics: column -> (unit, meaning)
 INDEX_DOCS = {
     "name": ("", "variant name (the HDF5 group /variants/NAME)"),
-    "status": ("", "converged | max_iter | infeasible | diverged | error (solve raised)"),
+    "status": ("", "converged, max_iter, infeasible, diverged or error (the solve raised)"),
     "cost": ("paper scale", "upright-trunk cost (UTP), as Table 3 of the paper"),
     "cost_weighted": ("", "the weighted objective the solver minimised"),
     "mean_trunk_tilt_deg": ("deg", "mean trunk tilt over the optimizer's samples"),
@@ -102,6 +102,10 @@ INDEX_DOCS = {
     "shard": ("1", "id of the batch (shard) that solved the variant"),
     "error": ("", "the exception message when status is error, else empty"),
 }
+# units of the sweep aliases (config.SWEEP_ALIASES); other axes: as in the config
+PARAM_UNITS = {"slope": "rise over run (surface.slope_unit)", "friction": "1", "stature": "m",
+               "body_mass": "kg", "leg_length_left": "factor", "leg_length_right": "factor",
+               "step_length": "m", "step_width": "m", "end_toe_x": "m", "max_total_time": "s"}
 _INT_COLUMNS = ("n_steps", "iterations", "evaluations", "outer_iterations", "batch_size", "shard")
 _STR_COLUMNS = ("name", "status", "worst_family", "error")
 
@@ -592,7 +596,7 @@ def column_doc(col: str, params=()) -> tuple[str, str]:
     from .metrics import METRIC_DOCS
 
     if col in params:
-        return ("as in the config", f"sweep parameter {col}")
+        return (PARAM_UNITS.get(col, "as in the config"), f"sweep parameter {col}")
     if col in INDEX_DOCS:
         return INDEX_DOCS[col]
     if col in METRIC_DOCS:
