@@ -1,100 +1,464 @@
-"""Throughput of torchgait's building blocks on the paper's level-walk problem.
+"""Batched torchgait solves against sequential IPOPT and SciPy SLSQP, on one machine, in one run.
 
-    python scripts/benchmark.py [--batch 1 4 16 64] [--repeat 5] [--out BENCHMARKS.md]
+    python scripts/benchmark.py [--batches 1,4,16,64] [--repeats 3] [--max-evals 10]
+        [--peers ipopt,slsqp] [--peer-variants 2] [--peer-max-time 240]
+        [--dtype float64,float32] [--device cpu] [--out BENCHMARKS.md]
 
-For each batch size B and dtype: the median wall time of one merit evaluation with its
-gradient (what an L-BFGS iteration costs) and of one column-coloured Jacobian (what a
-Levenberg-Marquardt iteration costs), per batch and per gait, with the torch thread
-count. Repeats report medians; the machine is noisy. Full solves and the IPOPT / SciPy
-peers are not part of this script yet.
+Problems: the paper's level walk (configs/level.yaml) at B = 1, and a sweep batch of B
+variants (slopes x statures around configs/sweep_slope_stature.yaml) at every B of
+--batches. torchgait solves a batch at once (torchgait.api.solve_phases, the solver and
+settings of the config, budgets capped by --max-evals / --max-iter per phase and variant);
+the peers solve the first --peer-variants variants of the largest sweep batch one after
+another, float64, on the same formulation (torchgait/solve/nlp.py: same design vector,
+initial guess, cost and un-aggregated constraints in tolerance units), each under an
+iteration and wall-time cap. Every final x, torchgait's or a peer's, is judged by
+torchgait's own check: converged = every family's max violation at the samples <= its
+tolerance. Peer per-gait time at B is extrapolated from the variants it ran (sequential
+solves scale linearly), and the table says so.
+
+Writes the markdown report (--out) and the raw numbers beside it (.json). Medians of
+--repeats; the machine is noisy. --throughput adds the building blocks (one merit +
+gradient, one coloured Jacobian) per B.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import platform
 import statistics
+import sys
+import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(ROOT))
 
-def build(B: int, dtype):
-    from torchgait.dynamics import slope_gravity
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+# ----------------------------------------------------------------------------- problems
+def level_variants(config: Path):
+    from torchgait.config import expand_variants, load_config
+
+    return expand_variants(load_config(config))
+
+
+def _grid(B: int) -> tuple[int, int]:
+    """B = a * b with a <= b as close as possible (slopes x statures)."""
+    a = int(math.isqrt(B))
+    while B % a:
+        a -= 1
+    return a, B // a
+
+
+def sweep_variants(config: Path, B: int):
+    """B variants: a grid of slopes in [0, 0.15] x statures in [1.55, 1.85] m."""
+    from torchgait.config import expand_variants, load_config
+
+    cfg = load_config(config)
+    a, b = _grid(B)
+    lin = lambda lo, hi, k: [round(lo + (hi - lo) * i / (k - 1), 6) for i in range(k)] \
+        if k > 1 else [round((lo + hi) / 2, 6)]  # noqa: E731
+    return expand_variants(replace(cfg, sweep={"slope": lin(0.0, 0.15, a),
+                                               "stature": lin(1.55, 1.85, b)}))
+
+
+def tiny_variants(B: int):
+    """A one-step walk with two segments per stage: for the smoke test only."""
+    from torchgait.config import load_config
+
+    vs = sweep_variants(ROOT / "configs" / "sweep_slope_stature.yaml", B)
+    cfg = load_config(ROOT / "configs" / "level.yaml")
+    plan = replace(cfg.plan, n_steps=1, end_toe=cfg.plan.start_toe)
+    disc = replace(cfg.discretization, segments_per_stage=2)
+    return [replace(v, config=replace(v.config, plan=plan, discretization=disc)) for v in vs]
+
+
+# ----------------------------------------------------------------------------- measuring
+class PeakRSS:
+    """Peak resident memory (MiB) of this process while the block runs, above its start.
+
+    Sampled every 20 ms from /proc (Linux); nan elsewhere. On CUDA, the peak allocated
+    device memory instead.
+    """
+
+    def __init__(self, device: torch.device):
+        self.device, self.peak_mib = device, math.nan
+
+    @staticmethod
+    def _rss() -> float:
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+        except OSError:
+            return math.nan
+
+    def __enter__(self):
+        if self.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.device)
+            self._base = torch.cuda.memory_allocated(self.device) / 2 ** 20
+            return self
+        self._base = self._peak = self._rss()
+        self._stop = threading.Event()
+
+        def poll():
+            while not self._stop.wait(0.02):
+                self._peak = max(self._peak, self._rss())
+
+        self._thread = threading.Thread(target=poll, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self.device.type == "cuda":
+            self.peak_mib = torch.cuda.max_memory_allocated(self.device) / 2 ** 20 - self._base
+            return
+        self._stop.set()
+        self._thread.join()
+        self.peak_mib = max(self._peak, self._rss()) - self._base
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def torchgait_solve(variants, dtype, device, max_evals, max_iter):
+    """One batched solve from the initial guess; returns a dict of its measurements."""
+    from torchgait.api import build_problem, solve_phases, solver_settings
     from torchgait.gait.guess import initial_guess
-    from torchgait.gait.problem import GaitProblem
-    from torchgait.gait.stepping import PAPER_STAGES, make_plan
-    from torchgait.model import load_skeleton
 
-    sk = load_skeleton(dtype=dtype)
-    slopes = torch.linspace(0.0, 0.3, B).tolist()
-    P = GaitProblem(sk, make_plan(PAPER_STAGES), slope_gravity(slopes, dtype=dtype),
-                    [-0.5, 0, 0], [0.5, 0, 0], 0.45, 0.1, 0.01)
-    return P, initial_guess(P)
+    t0 = time.perf_counter()
+    P = build_problem(variants, device=device, dtype=dtype)
+    x0 = initial_guess(P)
+    s = solver_settings(variants[0].config)
+    s = replace(s, max_evals=min(s.max_evals, max_evals) if max_evals else s.max_evals,
+                max_iter=min(s.max_iter, max_iter) if max_iter else s.max_iter)
+    with PeakRSS(device) as mem:
+        res = solve_phases(P, x0, s)
+        _sync(device)
+    wall = time.perf_counter() - t0
+    worst = _worst_normalised(variants, res.x)
+    return dict(wall_s=wall, per_gait_s=wall / P.B, iterations_median=_med(res.iterations),
+                iterations_max=int(res.iterations.max()),
+                evaluations_median=_med(res.evaluations), evaluations_max=int(res.evaluations.max()),
+                worst_violation_median=statistics.median(worst), worst_violation_max=max(worst),
+                converged=sum(w <= 1.0 for w in worst), status=list(res.status),
+                peak_mib=mem.peak_mib, settings=dict(inner=s.inner, max_evals=s.max_evals,
+                                                     max_iter=s.max_iter))
 
 
-def timed(fn, repeat: int) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeat):
+def _med(t: torch.Tensor) -> float:
+    return float(t.double().median())
+
+
+def _worst_normalised(variants, x) -> list[float]:
+    """(B,) per variant: the worst family's max violation / its tolerance (<= 1: converged),
+    judged in float64 on the CPU, so that a float32 or CUDA solve is held to the same check."""
+    from torchgait.api import build_problem
+
+    P = build_problem(variants, device="cpu", dtype=torch.float64)
+    x = x.detach().to("cpu", torch.float64)
+    with torch.no_grad():
+        ev = P.evaluate(x)
+        v = P.violations(ev)
+    ratios = torch.stack([v[k].double() / P.settings.tol(k) for k in v], -1)
+    return ratios.max(-1).values.cpu().tolist()
+
+
+def peer_solve(name, variants, max_iter, max_time):
+    """Variants one after another through peer `name`, float64 on the CPU."""
+    from torchgait.api import build_problem
+    from torchgait.gait.guess import initial_guess
+    from torchgait.solve.nlp import PEERS, GaitNLP
+
+    out = []
+    for v in variants:
         t0 = time.perf_counter()
+        P = build_problem([v], device="cpu", dtype=torch.float64)
+        x0 = initial_guess(P)[0].numpy()
+        with PeakRSS(torch.device("cpu")) as mem:
+            nlp = GaitNLP(P)
+            t_setup = time.perf_counter() - t0
+            r = PEERS[name](nlp, x0, max_iter=max_iter, max_time=max_time)
+        out.append(dict(variant=v.name, wall_s=time.perf_counter() - t0, setup_s=t_setup,
+                        solve_s=r.wall_time, iterations=r.iterations, points=r.points,
+                        jacobians=r.jacobians, converged=r.converged, worst_violation=r.worst,
+                        cost=r.cost, message=r.message, eval_s=r.time_eval,
+                        peak_mib=mem.peak_mib, n=nlp.n, m=nlp.m, nnz=len(nlp.jac_rows),
+                        colors=nlp.n_colors))
+        print(f"  {name} {v.name}: {out[-1]['wall_s']:.1f} s, {r.iterations} it, "
+              f"converged={r.converged}, worst={r.worst:.3g}, {r.message[:60]}", flush=True)
+    return out
+
+
+def throughput(variants, dtype, device, repeat, with_jacobian):
+    """Median s of one merit + gradient and of one coloured Jacobian of the batch."""
+    from torchgait.api import build_problem
+    from torchgait.gait.guess import initial_guess
+    from torchgait.solve.gauss_newton import _LSQ
+    from torchgait.solve.penalty import SolverSettings, _Merit
+
+    P = build_problem(variants, device=device, dtype=dtype)
+    x = initial_guess(P)
+    B = P.B
+    mask = torch.ones(B, dtype=torch.bool, device=x.device)
+    merit = _Merit(P, SolverSettings())
+    _, r, _ = merit.violation_at(x, mask)
+    lam = torch.zeros_like(r)
+    rho = torch.full((B,), 10.0, dtype=dtype, device=x.device)
+
+    def timed(fn, k):
         fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+        ts = []
+        for _ in range(k):
+            t0 = time.perf_counter()
+            fn()
+            _sync(x.device)
+            ts.append(time.perf_counter() - t0)
+        return statistics.median(ts)
+
+    t_grad = timed(lambda: merit(x, mask, lam, rho), repeat)
+    t_jac = math.nan
+    if with_jacobian:
+        lsq = _LSQ(P, SolverSettings())
+        t_jac = timed(lambda: lsq.jacobian(P, x, lam, rho), max(1, repeat // 2))
+    return dict(merit_grad_s=t_grad, jacobian_s=t_jac)
+
+
+# ----------------------------------------------------------------------------- report
+def _median_row(runs: list[dict]) -> dict:
+    keys = [k for k, v in runs[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    row = {k: statistics.median(r[k] for r in runs) for k in keys}
+    row["converged"] = min(r["converged"] for r in runs)  # the worst repeat: honest
+    row["status"] = runs[0]["status"]
+    row["settings"] = runs[0]["settings"]
+    row["repeats"] = len(runs)
+    row["wall_s_all"] = [r["wall_s"] for r in runs]
+    return row
+
+
+def _fmt(v, spec=".3g"):
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list[dict]):
+    L = ["# torchgait benchmarks", "",
+         f"Machine: {info['cpu']} ({info['cpu_count']} logical CPUs visible), "
+         f"{info['machine']}, {info['os']}. Device: {info['device']}. "
+         f"torch {info['torch']} with {info['threads']} intra-op threads; "
+         f"Python {info['python']}; numpy {info['numpy']}; scipy {info['scipy']}; "
+         f"cyipopt {info['cyipopt']}; Ipopt {info['ipopt']}.", "",
+         f"Command: `{info['command']}` ({info['total_s'] / 60:.1f} min in all).", "",
+         f"torchgait: `{info['solver']}`, budget per variant and phase "
+         f"max_evals = {info['max_evals']}, max_iter = {info['max_iter']} "
+         "(the kinematic phase and the full problem each get it). Times are wall seconds "
+         f"from building the problem to the solution, medians of {info['repeats']} repeats; "
+         "`conv.` counts variants whose every constraint family meets its tolerance at the "
+         "samples (torchgait's check, worst repeat); `worst viol.` is the median over the "
+         "variants of the worst family's max violation divided by its tolerance (<= 1 is "
+         "feasible); peak memory is the process's resident-set growth during the solve.", "",
+         "## torchgait, batched", "",
+         "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
+         "evaluations (median / max) | worst viol. (median / max) | conv. | peak MiB |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        L.append(f"| {r['problem']} | {r['dtype']} | {r['B']} | {_fmt(r['wall_s'], '.1f')} | "
+                 f"{_fmt(r['per_gait_s'], '.2f')} | {r['iterations_median']:.0f} / "
+                 f"{r['iterations_max']:.0f} | {r['evaluations_median']:.0f} / "
+                 f"{r['evaluations_max']:.0f} | {_fmt(r['worst_violation_median'])} / "
+                 f"{_fmt(r['worst_violation_max'])} | {r['converged']}/{r['B']} | "
+                 f"{_fmt(r['peak_mib'], '.0f')} |")
+    L += ["", "## Peers, sequential, float64, CPU", ""]
+    for name, p in peers.items():
+        if "missing" in p:
+            L.append(f"- **{name}**: not run: {p['missing']}")
+    ran = {k: p for k, p in peers.items() if "runs" in p}
+    if ran:
+        L += ["", f"Each peer solved the first {info['peer_variants']} variant(s) of the "
+              f"B = {info['peer_B']} sweep batch one after another, capped at "
+              f"{info['peer_max_iter']} iterations and {info['peer_max_time']:g} wall s per "
+              "variant; per-gait time is the mean over those variants (setup, i.e. the "
+              "Jacobian's sparsity pattern and colouring, included), and the peer's time "
+              "for B gaits is extrapolated as B x that, since a peer solves one gait after "
+              "another.", "",
+              "| peer | variants run | per gait (s) | iterations (mean) | f+grad / Jacobian "
+              "evals (mean) | worst viol. (median) | conv. | stop reason (first) |",
+              "|---|---|---|---|---|---|---|---|"]
+        for name, p in ran.items():
+            rs = p["runs"]
+            mean = lambda k: statistics.fmean(r[k] for r in rs)  # noqa: E731,B023
+            L.append(f"| {name} | {len(rs)} | {mean('wall_s'):.1f} | {mean('iterations'):.0f} | "
+                     f"{mean('points'):.0f} / {mean('jacobians'):.0f} | "
+                     f"{_fmt(statistics.median(r['worst_violation'] for r in rs))} | "
+                     f"{sum(r['converged'] for r in rs)}/{len(rs)} | {rs[0]['message'][:70]} |")
+        L += ["", "### torchgait / peer, per-gait time (< 1: torchgait is faster)", "",
+              "| problem | dtype | B | torchgait per gait (s) | conv. | " +
+              " | ".join(f"{k} per gait (s, extrapolated) | ratio torchgait/{k}" for k in ran) +
+              " |", "|---|---|---|---|---|" + "---|---|" * len(ran)]
+        for r in rows:
+            cells = []
+            for _name, p in ran.items():
+                pg = statistics.fmean(x["wall_s"] for x in p["runs"])
+                cells += [f"{pg:.1f}", f"{r['per_gait_s'] / pg:.3f}"]
+            L.append(f"| {r['problem']} | {r['dtype']} | {r['B']} | {r['per_gait_s']:.2f} | "
+                     f"{r['converged']}/{r['B']} | " + " | ".join(cells) + " |")
+        L += ["", "The ratio compares time per gait under each solver's budget, not time to "
+              "a converged gait, unless both converged counts are full."]
+    if thr:
+        L += ["", "## Building blocks", "",
+              "| dtype | B | merit + grad (ms) | per gait (ms) | coloured Jacobian (s) | "
+              "per gait (s) |", "|---|---|---|---|---|---|"]
+        for t in thr:
+            L.append(f"| {t['dtype']} | {t['B']} | {t['merit_grad_s'] * 1e3:.1f} | "
+                     f"{t['merit_grad_s'] / t['B'] * 1e3:.2f} | {_fmt(t['jacobian_s'], '.2f')} | "
+                     f"{_fmt(t['jacobian_s'] / t['B'], '.3f')} |")
+    if info.get("notes"):
+        L += ["", "## Notes", ""] + [f"- {n}" for n in info["notes"]]
+    extra = out.with_name("BENCHMARKS_extra.md")
+    if out.name == "BENCHMARKS.md" and extra.exists():  # hand-written sections (profile, goals)
+        L += ["", extra.read_text().rstrip()]
+    out.write_text("\n".join(L) + "\n")
+
+
+def _versions() -> dict:
+    import numpy
+
+    v = dict(numpy=numpy.__version__, scipy="missing", cyipopt="missing", ipopt="missing")
+    try:
+        import scipy
+        v["scipy"] = scipy.__version__
+    except ImportError:
+        pass
+    try:
+        import cyipopt
+        v["cyipopt"] = cyipopt.__version__
+        v["ipopt"] = getattr(cyipopt, "IPOPT_VERSION", None) or "unknown"
+        if isinstance(v["ipopt"], tuple):
+            v["ipopt"] = ".".join(map(str, v["ipopt"]))
+    except Exception:
+        pass
+    return v
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def _csv(kind):
+    return lambda s: [kind(x) for x in s.split(",") if x]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batch", type=int, nargs="+", default=[1, 4, 16, 64])
-    ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
-    ap.add_argument("--jacobian-max-batch", type=int, default=16,
-                    help="largest B for the Jacobian timing (memory: ~56 MB per gait)")
-    ap.add_argument("--out", default="BENCHMARKS.md")
+    ap.add_argument("--batches", type=_csv(int), default=[1, 4, 16, 64])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--max-evals", type=int, default=10,
+                    help="torchgait evaluation budget per variant and phase (0: the config's)")
+    ap.add_argument("--max-iter", type=int, default=0, help="iteration budget (0: the config's)")
+    ap.add_argument("--dtype", type=_csv(str), default=["float64", "float32"])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--problems", type=_csv(str), default=["level", "sweep"])
+    ap.add_argument("--peers", type=_csv(str), default=["ipopt", "slsqp"])
+    ap.add_argument("--peer-variants", type=int, default=2)
+    ap.add_argument("--peer-max-iter", type=int, default=3000)
+    ap.add_argument("--peer-max-time", type=float, default=240.0, help="wall s per peer variant")
+    ap.add_argument("--throughput", action="store_true", help="also time merit+grad / Jacobian")
+    ap.add_argument("--tiny", action="store_true", help="a one-step problem (smoke test)")
+    ap.add_argument("--config", default=str(ROOT / "configs" / "level.yaml"))
+    ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
+    ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
     args = ap.parse_args(argv)
+    for d in args.dtype:
+        if d not in _DTYPES:
+            ap.error(f"--dtype {d!r}: allowed {sorted(_DTYPES)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("--device cuda: no CUDA device here (torch.cuda.is_available() is False)")
+        return 2
+    t_all = time.perf_counter()
 
-    from torchgait.solve.gauss_newton import _LSQ
-    from torchgait.solve.penalty import SolverSettings, _Merit
+    def variants(problem, B):
+        if args.tiny:
+            return tiny_variants(B)
+        return level_variants(args.config) if problem == "level" else \
+            sweep_variants(Path(args.sweep_config), B)
 
-    rows = []
-    for dn in args.dtypes:
-        dtype = getattr(torch, dn)
-        for B in args.batch:
-            P, x = build(B, dtype)
-            mask = torch.ones(B, dtype=torch.bool)
-            merit = _Merit(P, SolverSettings())
-            _, r, _ = merit.violation_at(x, mask)
-            lam = torch.zeros_like(r)
-            rho = torch.full((B,), 10.0, dtype=dtype)
-            t_grad = timed(lambda: merit(x, mask, lam, rho), args.repeat)  # noqa: B023 (called at once)
-            t_jac = float("nan")
-            if B <= args.jacobian_max_batch:
-                lsq = _LSQ(P, SolverSettings())
-                t_jac = timed(lambda: lsq.jacobian(P, x, lam, rho), max(1, args.repeat // 2))  # noqa: B023
-            rows.append(dict(dtype=dn, B=B, merit_grad_s=t_grad, merit_grad_per_gait_s=t_grad / B,
-                             jacobian_s=t_jac, jacobian_per_gait_s=t_jac / B))
-            print(f"{dn} B={B:4d}: merit+grad {t_grad * 1e3:8.1f} ms ({t_grad / B * 1e3:7.2f} "
-                  f"ms/gait)   jacobian {t_jac:7.2f} s ({t_jac / B:6.3f} s/gait)", flush=True)
+    cases = [(p, B) for p in args.problems for B in ([1] if p == "level" else args.batches)]
+    # one untimed solve first: imports, lazily built tables and allocator warm-up
+    torchgait_solve(variants(*cases[0]), _DTYPES[args.dtype[0]], device, 1, 1)
+    rows, thr = [], []
+    for dn in args.dtype:
+        for problem, B in cases:
+            vs = variants(problem, B)
+            runs = []
+            for k in range(args.repeats):
+                runs.append(torchgait_solve(vs, _DTYPES[dn], device, args.max_evals, args.max_iter))
+                r = runs[-1]
+                print(f"torchgait {problem} {dn} B={B:3d} repeat {k}: {r['wall_s']:7.1f} s "
+                      f"({r['per_gait_s']:6.2f} s/gait), converged {r['converged']}/{B}, "
+                      f"worst viol/tol {r['worst_violation_max']:.3g}, "
+                      f"peak {r['peak_mib']:.0f} MiB", flush=True)
+            rows.append(dict(problem=problem, dtype=dn, B=B, **_median_row(runs), runs=runs))
+            if args.throughput and problem == "sweep":
+                thr.append(dict(dtype=dn, B=B, **throughput(vs, _DTYPES[dn], device,
+                                                            max(3, args.repeats), B <= 16)))
+
+    from torchgait.solve.nlp import peer_available
+
+    peers = {}
+    peer_B = max(args.batches)
+    pvs = variants("sweep", peer_B)[:args.peer_variants]
+    for name in args.peers:
+        why = peer_available(name)
+        if why is not None:
+            print(f"peer {name}: not run ({why})")
+            peers[name] = {"missing": why}
+            continue
+        print(f"peer {name}: {len(pvs)} variant(s), sequential", flush=True)
+        peers[name] = {"runs": peer_solve(name, pvs, args.peer_max_iter, args.peer_max_time)}
+
+    from torchgait.solve.penalty import SolverSettings
+
+    base = level_variants(args.config)[0].config
+    cmd = "python scripts/benchmark.py " + " ".join(a if " " not in a else repr(a)
+                                                     for a in (argv if argv is not None
+                                                               else sys.argv[1:]))
     info = dict(torch=torch.__version__, threads=torch.get_num_threads(),
-                machine=platform.machine(), processor=platform.processor() or "unknown",
-                python=platform.python_version(), command="python scripts/benchmark.py " +
-                " ".join(f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-                         for k, v in vars(args).items() if k != "out"))
+                machine=platform.machine(), cpu=_cpu_name(), cpu_count=os.cpu_count(),
+                os=platform.platform(terse=True), python=platform.python_version(),
+                device=str(device) if device.type == "cpu" else torch.cuda.get_device_name(device),
+                command=cmd.strip(), repeats=args.repeats, max_evals=args.max_evals or "config",
+                max_iter=args.max_iter or "config",
+                solver=f"inner={base.solver.inner}, method={base.solver.method}, "
+                       f"kinematic_phase={base.solver.kinematic_phase}",
+                peer_variants=len(pvs), peer_B=peer_B, peer_max_iter=args.peer_max_iter,
+                peer_max_time=args.peer_max_time, total_s=time.perf_counter() - t_all,
+                defaults=dict(vars(SolverSettings())), **_versions(),
+                notes=["No GPU was available to this run: `--device cuda` was not measured."]
+                if device.type == "cpu" else [])
     out = Path(args.out)
-    lines = ["# torchgait benchmarks", "",
-             f"torch {info['torch']}, {info['threads']} threads, {info['machine']}, "
-             f"Python {info['python']}. Medians of {args.repeat} repeats.", "",
-             f"Command: `{info['command']}`", "",
-             "| dtype | B | merit + grad (ms) | per gait (ms) | coloured Jacobian (s) | per gait (s) |",
-             "|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['dtype']} | {r['B']} | {r['merit_grad_s'] * 1e3:.1f} | "
-                     f"{r['merit_grad_per_gait_s'] * 1e3:.2f} | {r['jacobian_s']:.2f} | "
-                     f"{r['jacobian_per_gait_s']:.3f} |")
-    out.write_text("\n".join(lines) + "\n")
-    out.with_suffix(".json").write_text(json.dumps(dict(info=info, rows=rows), indent=2) + "\n")
+    write_report(out, info, rows, peers, thr)
+    out.with_suffix(".json").write_text(json.dumps(dict(info=info, rows=rows, peers=peers,
+                                                        throughput=thr), indent=2,
+                                                   default=str) + "\n")
     print(f"wrote {out} and {out.with_suffix('.json')}")
     return 0
 

@@ -1,21 +1,42 @@
-"""Smoke test of scripts/benchmark.py on a tiny run (no timing is asserted)."""
+"""Smoke test of scripts/benchmark.py on a tiny problem (no timing is asserted)."""
 
 import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_benchmark_script_runs_and_writes_tables(tmp_path):
+@pytest.fixture(scope="module")
+def bench():
     spec = importlib.util.spec_from_file_location("benchmark", ROOT / "scripts" / "benchmark.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     out = tmp_path / "BENCH.md"
-    assert mod.main(["--batch", "1", "2", "--repeat", "1", "--dtypes", "float64",
-                     "--jacobian-max-batch", "1", "--out", str(out)]) == 0
-    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
-    assert [r["B"] for r in rows] == [1, 2]
-    assert all(r["merit_grad_s"] > 0 for r in rows)
-    assert rows[0]["jacobian_s"] > 0
-    assert "| float64 | 2 |" in out.read_text()
+    # an unknown peer stands in for a missing one: the script must say so and go on
+    assert bench.main(["--tiny", "--batches", "1,2", "--repeats", "1", "--max-evals", "2",
+                       "--max-iter", "2", "--dtype", "float64", "--problems", "sweep",
+                       "--peers", "slsqp,nosuchpeer", "--peer-variants", "1",
+                       "--peer-max-iter", "2", "--peer-max-time", "20", "--threads", "1",
+                       "--out", str(out)]) == 0
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert [(r["problem"], r["B"]) for r in data["rows"]] == [("sweep", 1), ("sweep", 2)]
+    assert all(r["wall_s"] > 0 and 0 <= r["converged"] <= r["B"] for r in data["rows"])
+    assert "missing" in data["peers"]["nosuchpeer"]
+    assert len(data["peers"]["slsqp"]["runs"]) == 1
+    text = out.read_text()
+    assert "| sweep | float64 | 2 |" in text
+    assert "nosuchpeer**: not run" in text
+    assert "ratio torchgait/slsqp" in text
+    assert data["info"]["threads"] == 1
+
+
+def test_sweep_grid_has_b_variants(bench):
+    assert bench._grid(64) == (8, 8) and bench._grid(12) == (3, 4) and bench._grid(1) == (1, 1)
+    assert len(bench.sweep_variants(ROOT / "configs" / "sweep_slope_stature.yaml", 4)) == 4
