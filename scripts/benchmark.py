@@ -261,22 +261,22 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
          f"torchgait: `{info['solver']}`, budget per variant and phase "
          f"max_evals = {info['max_evals']}, max_iter = {info['max_iter']} "
          "(the kinematic phase and the full problem each get it). Times are wall seconds "
-         f"from building the problem to the solution, medians of {info['repeats']} repeats; "
+         f"from building the problem to the solution, medians over the repeats (`rep.`); "
          "`conv.` counts variants whose every constraint family meets its tolerance at the "
          "samples (torchgait's check, worst repeat); `worst viol.` is the median over the "
          "variants of the worst family's max violation divided by its tolerance (<= 1 is "
          "feasible); peak memory is the process's resident-set growth during the solve.", "",
          "## torchgait, batched", "",
          "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
-         "evaluations (median / max) | worst viol. (median / max) | conv. | peak MiB |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "evaluations (median / max) | worst viol. (median / max) | conv. | peak MiB | rep. |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(f"| {r['problem']} | {r['dtype']} | {r['B']} | {_fmt(r['wall_s'], '.1f')} | "
                  f"{_fmt(r['per_gait_s'], '.2f')} | {r['iterations_median']:.0f} / "
                  f"{r['iterations_max']:.0f} | {r['evaluations_median']:.0f} / "
                  f"{r['evaluations_max']:.0f} | {_fmt(r['worst_violation_median'])} / "
                  f"{_fmt(r['worst_violation_max'])} | {r['converged']}/{r['B']} | "
-                 f"{_fmt(r['peak_mib'], '.0f')} |")
+                 f"{_fmt(r['peak_mib'], '.0f')} | {r['repeats']} |")
     L += ["", "## Peers, sequential, float64, CPU", ""]
     for name, p in peers.items():
         if "missing" in p:
@@ -367,6 +367,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=_csv(int), default=[1, 4, 16, 64])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats-large", type=int, default=1,
+                    help="repeats for B >= --large-batch (their solves take minutes)")
+    ap.add_argument("--large-batch", type=int, default=64)
     ap.add_argument("--max-evals", type=int, default=10,
                     help="torchgait evaluation budget per variant and phase (0: the config's)")
     ap.add_argument("--max-iter", type=int, default=0, help="iteration budget (0: the config's)")
@@ -409,7 +412,8 @@ def main(argv=None) -> int:
         for problem, B in cases:
             vs = variants(problem, B)
             runs = []
-            for k in range(args.repeats):
+            n_rep = args.repeats_large if B >= args.large_batch else args.repeats
+            for k in range(n_rep):
                 runs.append(torchgait_solve(vs, _DTYPES[dn], device, args.max_evals, args.max_iter))
                 r = runs[-1]
                 print(f"torchgait {problem} {dn} B={B:3d} repeat {k}: {r['wall_s']:7.1f} s "

@@ -1,0 +1,239 @@
+"""Where the time of one torchgait evaluation and one solver iteration goes.
+
+    python scripts/profile_solve.py [--batch 1] [--evals 5] [--threads 1] [--compile]
+
+On the paper's level walk (configs/level.yaml; --batch B tiles it into B variants):
+  1. torch.profiler on --evals merit + gradient evaluations (one L-BFGS iteration's work)
+     with record_function labels around the spline, kinematics, dynamics, constraints and
+     cost pieces (installed by wrapping the module functions from here: the library is not
+     edited), the backward pass and the L-BFGS direction update;
+  2. the same on one Levenberg-Marquardt iteration: the coloured forward-mode Jacobian,
+     J^T J and the Cholesky solves, one trial residual;
+  3. float32 against float64: time and the relative difference of merit and gradient;
+  4. with --compile, torch.compile of the merit (compile time, steady-state speed-up).
+Prints a summary and writes it as JSON (--out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch.profiler import ProfilerActivity, profile, record_function
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+PHASES = ("spline", "kinematics", "dynamics", "constraints", "cost", "backward",
+          "lbfgs update", "jacobian", "lm linear algebra", "lm trial residual")
+
+
+def _label(name, fn):
+    @functools.wraps(fn)
+    def wrapped(*a, **k):
+        with record_function(name):
+            return fn(*a, **k)
+    return wrapped
+
+
+def install_labels():
+    """Wrap the functions GaitProblem._evaluate calls in record_function labels."""
+    import torchgait.gait.problem as prob
+    from torchgait import spline
+    from torchgait.gait import constraints as C
+
+    spline.evaluate = _label("spline", spline.evaluate)
+    prob.forward_kinematics = _label("kinematics", prob.forward_kinematics)
+    prob.igf_wrench = _label("dynamics", prob.igf_wrench)
+    prob.trunk_tilt = _label("cost", prob.trunk_tilt)
+    for name in ("zmp_in_bos", "foot_collision", "joint_limits", "toe_target", "static_ends",
+                 "yaw_moment", "friction", "contact_slip", "contact_height", "swing_clearance"):
+        setattr(C, name, _label("constraints", getattr(C, name)))
+
+
+def build(B, dtype):
+    from torchgait.api import build_problem
+    from torchgait.config import expand_variants, load_config
+    from torchgait.gait.guess import initial_guess
+
+    vs = expand_variants(load_config(ROOT / "configs" / "level.yaml")) * B
+    P = build_problem(vs, dtype=dtype, device="cpu")
+    return P, initial_guess(P)
+
+
+def summarise(prof, wall: float, n: int) -> dict:
+    """Per-phase inclusive CPU time, operator counts and Python vs operator time."""
+    evs = prof.events()
+    phase = {p: 0.0 for p in PHASES}
+    top_ops, self_ops = 0, 0.0
+    for e in evs:
+        if e.name in phase:
+            phase[e.name] += e.cpu_time_total / 1e6
+        if e.name.startswith("aten::"):
+            self_ops += e.self_cpu_time_total / 1e6
+            p = e.cpu_parent
+            if p is None or not p.name.startswith("aten::"):
+                top_ops += 1
+    return dict(wall_s=wall, per_call_s=wall / n, ops_per_call=top_ops / n,
+                aten_self_s_per_call=self_ops / n,
+                outside_ops_share=max(0.0, 1 - self_ops / wall),
+                phase_s_per_call={k: v / n for k, v in phase.items() if v},
+                phase_share={k: v / wall for k, v in phase.items() if v})
+
+
+def profile_merit(P, x, n):
+    from torchgait.solve.lbfgs import History
+    from torchgait.solve.penalty import SolverSettings, _Merit
+
+    B = P.B
+    merit = _Merit(P, SolverSettings())
+    mask = torch.ones(B, dtype=torch.bool)
+    _, r, _ = merit.violation_at(x, mask)
+    lam, rho = torch.zeros_like(r), torch.full((B,), 10.0, dtype=x.dtype)
+    hist = History.empty(B, x.shape[1], 30, x.dtype, "cpu")
+    for _ in range(3):  # fill some memory so the two-loop recursion does real work
+        hist.push(1e-3 * torch.randn_like(x), 1e-3 * torch.randn_like(x),
+                  torch.ones(B, dtype=torch.bool))
+
+    def once():
+        xs = x.detach().requires_grad_(True)
+        ev = P.evaluate(xs)
+        rr = merit.residuals(ev)
+        L = merit.merit(P, ev, rr, lam, rho)
+        with record_function("backward"):
+            (g,) = torch.autograd.grad(L.sum(), xs)
+        with record_function("lbfgs update"):
+            hist.direction(g, torch.full((B,), 1e-2, dtype=x.dtype))
+
+    once()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            once()
+        wall = time.perf_counter() - t0
+    return summarise(prof, wall, n), prof
+
+
+def profile_lm(P, x):
+    from torchgait.solve.gauss_newton import _LSQ
+    from torchgait.solve.penalty import SolverSettings
+
+    B = P.B
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(B, dtype=torch.bool))
+    lam, rho = torch.zeros_like(r), torch.full((B,), 10.0, dtype=x.dtype)
+    with torch.no_grad():
+        lsq.jacobian(P, x, lam, rho)  # the pattern and colouring, once per problem
+
+    def once():
+        with torch.no_grad():
+            with record_function("jacobian"):
+                F, J = lsq.jacobian(P, x, lam, rho)
+            with record_function("lm linear algebra"):
+                JtJ = torch.stack([Jb.T @ Jb for Jb in J])
+                g = torch.stack([Jb.T @ Fb[:, None] for Jb, Fb in zip(J, F, strict=True)])
+                d = JtJ.diagonal(dim1=1, dim2=2).clamp(min=1e-12)
+                A = JtJ + torch.diag_embed(1e-3 * d)
+                L, _ = torch.linalg.cholesky_ex(A)
+                dx = -torch.cholesky_solve(g, L)[..., 0]
+            with record_function("lm trial residual"):
+                lsq.residual(P, x + 1e-3 * dx / dx.abs().max(), lam, rho)
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        once()
+        wall = time.perf_counter() - t0
+    out = summarise(prof, wall, 1)
+    out["n_colors"] = int(lsq.n_colors)
+    out["jacobian_shape"] = [int(B), int(lsq.pattern.shape[0]), int(lsq.pattern.shape[1])]
+    return out
+
+
+def merit_fn(P, x):
+    from torchgait.solve.penalty import SolverSettings, _Merit
+
+    merit = _Merit(P, SolverSettings())
+    B = P.B
+    _, r, _ = merit.violation_at(x, torch.ones(B, dtype=torch.bool))
+    lam, rho = torch.zeros_like(r), torch.full((B,), 10.0, dtype=x.dtype)
+
+    def f(z):
+        ev = P.evaluate(z)
+        return merit.merit(P, ev, merit.residuals(ev), lam, rho).sum()
+    return f
+
+
+def timed_grad(f, x, k=10):
+    ts = []
+    for _ in range(k + 1):
+        t0 = time.perf_counter()
+        xs = x.detach().requires_grad_(True)
+        (g,) = torch.autograd.grad(f(xs), xs)
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts[1:]), g
+
+
+def compare_float32(B):
+    P64, x64 = build(B, torch.float64)
+    P32, _ = build(B, torch.float32)
+    x32 = x64.float()
+    t64, g64 = timed_grad(merit_fn(P64, x64), x64)
+    t32, g32 = timed_grad(merit_fn(P32, x32), x32)
+    f64 = float(merit_fn(P64, x64)(x64))
+    f32 = float(merit_fn(P32, x32)(x32))
+    return dict(float64_s=t64, float32_s=t32, speedup=t64 / t32,
+                merit_rel_diff=abs(f32 - f64) / abs(f64),
+                grad_rel_diff=float((g32.double() - g64).norm() / g64.norm()))
+
+
+def try_compile(B):
+    P, x = build(B, torch.float64)
+    f = merit_fn(P, x)
+    t_eager, _ = timed_grad(f, x)
+    try:
+        cf = torch.compile(f, dynamic=False)
+        t0 = time.perf_counter()
+        xs = x.detach().requires_grad_(True)
+        torch.autograd.grad(cf(xs), xs)
+        t_compile = time.perf_counter() - t0
+        t_comp, _ = timed_grad(cf, x)
+        return dict(eager_s=t_eager, compile_s=t_compile, compiled_s=t_comp,
+                    speedup=t_eager / t_comp)
+    except Exception as e:  # record why, do not hide it
+        return dict(eager_s=t_eager, error=f"{type(e).__name__}: {str(e)[:500]}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--evals", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--table", action="store_true", help="print the profiler's operator table")
+    ap.add_argument("--out", default="profile.json")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    install_labels()
+    P, x = build(args.batch, torch.float64)
+    res = dict(batch=args.batch, threads=args.threads, torch=torch.__version__)
+    res["merit_grad"], prof = profile_merit(P, x, args.evals)
+    if args.table:
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+    res["lm_iteration"] = profile_lm(P, x)
+    res["float32"] = compare_float32(args.batch)
+    if args.compile:
+        res["compile"] = try_compile(args.batch)
+    print(json.dumps(res, indent=2))
+    Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
