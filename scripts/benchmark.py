@@ -323,9 +323,9 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
                      f"{_fmt(t['jacobian_s'] / t['B'], '.3f')} |")
     if info.get("notes"):
         L += ["", "## Notes", ""] + [f"- {n}" for n in info["notes"]]
-    extra = out.with_name("BENCHMARKS_extra.md")
-    if out.name == "BENCHMARKS.md" and extra.exists():  # hand-written sections (profile, goals)
-        L += ["", extra.read_text().rstrip()]
+    notes = ROOT / "docs" / "benchmark_notes.md"
+    if out.name == "BENCHMARKS.md" and notes.exists():  # hand-written: install, profile
+        L += ["", notes.read_text().rstrip()]
     out.write_text("\n".join(L) + "\n")
 
 
@@ -366,11 +366,13 @@ def _csv(kind):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=_csv(int), default=[1, 4, 16, 64])
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--repeats-large", type=int, default=1,
                     help="repeats for B >= --large-batch (their solves take minutes)")
-    ap.add_argument("--large-batch", type=int, default=64)
-    ap.add_argument("--max-evals", type=int, default=10,
+    ap.add_argument("--large-batch", type=int, default=16)
+    ap.add_argument("--float32-max-batch", type=int, default=16,
+                    help="largest B solved in float32 (float64 runs every B)")
+    ap.add_argument("--max-evals", type=int, default=4,
                     help="torchgait evaluation budget per variant and phase (0: the config's)")
     ap.add_argument("--max-iter", type=int, default=0, help="iteration budget (0: the config's)")
     ap.add_argument("--dtype", type=_csv(str), default=["float64", "float32"])
@@ -378,9 +380,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--problems", type=_csv(str), default=["level", "sweep"])
     ap.add_argument("--peers", type=_csv(str), default=["ipopt", "slsqp"])
-    ap.add_argument("--peer-variants", type=int, default=2)
+    ap.add_argument("--peer-variants", type=int, default=1)
     ap.add_argument("--peer-max-iter", type=int, default=3000)
-    ap.add_argument("--peer-max-time", type=float, default=240.0, help="wall s per peer variant")
+    ap.add_argument("--peer-max-time", type=float, default=180.0, help="wall s per peer variant")
     ap.add_argument("--throughput", action="store_true", help="also time merit+grad / Jacobian")
     ap.add_argument("--tiny", action="store_true", help="a one-step problem (smoke test)")
     ap.add_argument("--config", default=str(ROOT / "configs" / "level.yaml"))
@@ -410,6 +412,8 @@ def main(argv=None) -> int:
     rows, thr = [], []
     for dn in args.dtype:
         for problem, B in cases:
+            if dn == "float32" and B > args.float32_max_batch:
+                continue
             vs = variants(problem, B)
             runs = []
             n_rep = args.repeats_large if B >= args.large_batch else args.repeats
