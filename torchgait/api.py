@@ -50,7 +50,7 @@ def problem_settings(cfg: RunConfig) -> ProblemSettings:
 def solver_settings(cfg: RunConfig) -> SolverSettings:
     s = cfg.solver
     return SolverSettings(method=s.method, inner=s.inner, kinematic_phase=s.kinematic_phase,
-                          feasibility_phase=s.feasibility_phase,
+                          feasibility_phase=s.feasibility_phase, homotopy=tuple(s.homotopy),
                           rho_init=s.rho_init, rho_growth=s.rho_growth,
                           rho_max=s.rho_max, max_outer=s.max_outer, max_inner=s.max_inner,
                           max_iter=s.max_iter, max_evals=s.max_evals, history=s.history)
@@ -188,7 +188,9 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
 
     kinematic (settings.kinematic_phase): the kinematic families alone;
     feasibility (settings.feasibility_phase): every family, no cost: a nonlinear
-        least-squares problem whose solution is a motion that meets the constraints;
+        least-squares problem whose solution is a motion that meets the constraints; first
+        with the segment accelerations scaled by each of settings.homotopy (0: the
+        quasi-static walk, whose ZMP is the COM's projection), then with the full dynamics;
     full: the cost under every constraint (augmented Lagrangian).
     The cost pulls a motion away from the constraints much less from a feasible start than
     from a guess. Iterations, evaluations and wall time of all phases are summed; the status
@@ -207,6 +209,10 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
         x0 = done[-1].x
     feas = None
     if settings.feasibility_phase:
+        for scale in settings.homotopy:
+            done.append(run(_phase_problem(P, cost_weights={}, inertia_scale=scale), x0,
+                            settings, progress=_tagged(progress, f"feasibility@{scale:g}")))
+            x0 = done[-1].x
         feas = run(_phase_problem(P, cost_weights={}), x0, settings,
                    progress=_tagged(progress, "feasibility"))
         done.append(feas)
@@ -223,9 +229,12 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
 
 def _keep_feasible(P: GaitProblem, res, feas) -> None:
     """Where the full phase lost the feasibility that the feasibility phase had reached."""
-    worst = torch.stack([v / P.settings.tol(k) for k, v in res.violation.items()]).max(0).values
-    for b, (st_f, st) in enumerate(zip(feas.status, res.status, strict=True)):
-        if st_f == "converged" and st != "converged" and float(worst[b]) > 1.0:
+    def worst(r):
+        return torch.stack([v / P.settings.tol(k) for k, v in r.violation.items()]).max(0).values
+
+    w_full, w_feas = worst(res), worst(feas)
+    for b, st in enumerate(res.status):
+        if st != "converged" and float(w_feas[b]) <= 1.0 < float(w_full[b]):
             res.x[b] = feas.x[b]
             res.status[b] = "max_iter"
     with torch.no_grad():

@@ -214,6 +214,7 @@ class SolverSection:
     inner: str = "lm"
     kinematic_phase: bool = False
     feasibility_phase: bool = True
+    homotopy: tuple = ()
     rho_init: float = 10.0
     rho_growth: float = 4.0
     rho_max: float = 1.0e9
@@ -387,6 +388,18 @@ def _bool(ctx, key, v):
     return v
 
 
+def _inertia_scales(ctx, key, v):
+    allowed = "must be a list of numbers in [0, 1) (inertia scales), e.g. [0.0] or []"
+    if not isinstance(v, (list, tuple)):
+        ctx.fail(key, v, allowed)
+    out = []
+    for i, h in enumerate(v):
+        if not _is_number(h) or not 0.0 <= float(h) < 1.0:
+            ctx.fail(f"{key}[{i}]", h, allowed)
+        out.append(float(h))
+    return tuple(out)
+
+
 def _vec3(unit="m"):
     component = _num()
     allowed = f"must be a list of 3 numbers [{unit}]"
@@ -533,6 +546,7 @@ _SCHEMA: dict[str, Any] = {
         "inner": _choice("lm", "lbfgs"),
         "kinematic_phase": _bool,
         "feasibility_phase": _bool,
+        "homotopy": _inertia_scales,
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),
         "rho_max": _POSITIVE,

@@ -43,6 +43,8 @@ class SolverSettings:
         limits, foot collision), then go on from there.
     feasibility_phase: then solve every constraint family with the cost switched off (a
         nonlinear least-squares feasibility problem), then the full problem from there.
+    homotopy: inertia scales in [0, 1) solved, in order, before the feasibility phase proper
+        (GaitProblem's ProblemSettings.inertia_scale): 0 is the quasi-static walk.
     rho_init, rho_growth, rho_max: penalty weight schedule (per variant).
     feas_reduction: rho grows unless the worst violation fell below this fraction of the last.
     max_outer: multiplier / weight updates per variant. max_inner: inner iterations per update
@@ -62,6 +64,7 @@ class SolverSettings:
     inner: str = "lm"
     kinematic_phase: bool = False
     feasibility_phase: bool = True
+    homotopy: tuple = ()
     rho_init: float = 10.0
     rho_growth: float = 4.0
     rho_max: float = 1e9
@@ -84,6 +87,8 @@ class SolverSettings:
             raise ValueError(f"method = {self.method!r}: allowed 'al' or 'penalty'")
         if self.inner not in ("lm", "lbfgs"):
             raise ValueError(f"inner = {self.inner!r}: allowed 'lm' or 'lbfgs'")
+        if not all(0.0 <= h < 1.0 for h in self.homotopy):
+            raise ValueError(f"homotopy = {self.homotopy!r}: inertia scales must be in [0, 1)")
         for k in ("rho_init", "rho_growth", "rho_max", "cost_scale", "first_step"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"{k} = {getattr(self, k)!r}: must be > 0")
