@@ -20,10 +20,26 @@ from __future__ import annotations
 
 import time
 import warnings
+from dataclasses import replace
 
 import torch
 
+from ..gait.problem import COST_TERMS
 from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
+
+# structure key -> (pattern of every cost term and constraint row, cost rows per term, n cost
+# rows); (structure key, active cost terms) -> (pattern, column colours)
+_PATTERNS: dict = {}
+_COLORINGS: dict = {}
+
+
+def _structure_key(P) -> tuple:
+    """What a residual vector's sparsity pattern depends on (not the bodies' sizes, the
+    slope, the targets or the weights)."""
+    s, sk = P.settings, P.skel
+    return (sk.dof_names, sk.segment_names, sk.point_names, tuple(P.plan.stages),
+            s.segments_per_stage, s.samples_per_segment, tuple(s.families), s.static_ends,
+            P.n_var, str(sk.dtype), str(sk.device))
 
 
 class _LSQ:
@@ -66,20 +82,41 @@ class _LSQ:
         return torch.cat([self.cost_residuals(sub, ev), con], 1)
 
     def _pattern(self, sub, x, lam, rho):
-        # structural pattern from a dense Jacobian with every inequality
-        # treated as active (lambda huge), at a perturbed point and under a tilted gravity
-        # (level gravity would hide entries that a slope variant has), so that no
-        # structural entry is missed
-        big = torch.full_like(lam[:1], 1e6)
-        xp = x[:1] + 1e-3 * torch.randn(x[:1].shape, generator=torch.Generator().manual_seed(0),
-                                        dtype=x.dtype).to(x.device)
-        one = sub.select([0])
-        tilt = torch.tensor([[0.3, 0.2, 0.0]], dtype=x.dtype, device=x.device)
-        pat_problem = type(one)(one.skel, one.plan, one.gravity + tilt, one.x_init, one.x_final,
-                                one.mu, one.d_min, one.y_max, one.settings)
-        f = lambda z: self.residual(pat_problem, z[None], big, rho[:1])[0]  # noqa: E731
-        J = torch.autograd.functional.jacobian(f, xp[0], vectorize=True, strategy="forward-mode")
-        return J != 0
+        """(M, n) bool structural pattern of F for sub's residual layout (cached).
+
+        The pattern of every cost term and every constraint row is found once per problem
+        structure (model topology, stage sequence, discretisation, families), from a dense
+        Jacobian with every inequality treated as active (lambda huge), at a perturbed point,
+        under a tilted gravity (level gravity would hide entries that a slope variant has)
+        and with the full dynamics (inertia_scale 1), so that no structural entry is missed;
+        the phases of a solve (feasibility without cost, full with it) and later solves of
+        the same structure then reuse it.
+        """
+        key = _structure_key(sub)
+        if key not in _PATTERNS:
+            big = torch.full_like(lam[:1], 1e6)
+            xp = x[:1] + 1e-3 * torch.randn(x[:1].shape,
+                                            generator=torch.Generator().manual_seed(0),
+                                            dtype=x.dtype).to(x.device)
+            one = sub.select([0])
+            tilt = torch.tensor([[0.3, 0.2, 0.0]], dtype=x.dtype, device=x.device)
+            every_cost = replace(one.settings, inertia_scale=1.0,
+                                 cost_weights={t: 1.0 for t in COST_TERMS})
+            pat_problem = type(one)(one.skel, one.plan, one.gravity + tilt, one.x_init,
+                                    one.x_final, one.mu, one.d_min, one.y_max, every_cost)
+            f = lambda z: self.residual(pat_problem, z[None], big, rho[:1])[0]  # noqa: E731
+            J = torch.autograd.functional.jacobian(f, xp[0], vectorize=True,
+                                                   strategy="forward-mode")
+            N, D = one.N, one.D
+            widths = {"utp": 3 * N, "joint_acceleration": D * N, "total_time": 1}
+            rows, start = {}, 0
+            for t in COST_TERMS:
+                rows[t] = slice(start, start + widths[t])
+                start += widths[t]
+            _PATTERNS[key] = (J != 0, rows, start)
+        pat, rows, n_cost = _PATTERNS[key]
+        active = [rows[t] for t in COST_TERMS if sub.settings.cost_weights.get(t, 0)]
+        return torch.cat([pat[r] for r in active] + [pat[n_cost:]], 0)
 
     def _color(self, pattern: torch.Tensor):
         """Greedy colouring: columns of one colour have disjoint row supports."""
@@ -101,11 +138,14 @@ class _LSQ:
     def _compressed(self, sub, x, lam, rho) -> tuple[torch.Tensor, torch.Tensor]:
         """F (B, M) and the column-compressed Jacobian Jc (K, B, M), one row per colour."""
         if self.colors is None:
-            pat = self._pattern(sub, x, lam, rho)
-            self.pattern = pat
-            self.colors = self._color(pat.cpu()).to(x.device)
+            key = (_structure_key(sub), tuple(t for t in COST_TERMS
+                                              if sub.settings.cost_weights.get(t, 0)))
+            if key not in _COLORINGS:
+                pat = self._pattern(sub, x, lam, rho)
+                _COLORINGS[key] = (pat, self._color(pat.cpu()).to(x.device))
+            self.pattern, self.colors = _COLORINGS[key]
             self.n_colors = int(self.colors.max()) + 1
-            self.nz_rows, self.nz_cols = pat.nonzero(as_tuple=True)
+            self.nz_rows, self.nz_cols = self.pattern.nonzero(as_tuple=True)
         n = x.shape[1]
         seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
         seeds[self.colors, torch.arange(n, device=x.device)] = 1.0

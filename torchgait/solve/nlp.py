@@ -314,6 +314,13 @@ def solve_slsqp(nlp: GaitNLP, x0, max_iter: int = 500, max_time: float = 600.0,
     from scipy.optimize import minimize
 
     eq, ineq = np.flatnonzero(nlp.eq), np.flatnonzero(~nlp.eq)
+    if len(eq) > nlp.n:
+        # SciPy's SLSQP aborts the whole process (not an exception) when its least-squares
+        # subproblem has more equality rows than variables; the gait's equalities are
+        # redundant (six points of one rigid foot), so this happens on small problems
+        return _finish(nlp, "slsqp", np.asarray(x0, dtype=float), time.perf_counter(), 0,
+                       f"not run: {len(eq)} equality constraints > {nlp.n} variables "
+                       "(SLSQP needs at most as many as variables)")
     cons = [dict(type="eq", fun=lambda x: nlp.constraints(x)[eq],
                  jac=lambda x: nlp.jacobian_dense(x)[eq]),
             dict(type="ineq", fun=lambda x: -nlp.constraints(x)[ineq],
