@@ -1,5 +1,7 @@
 """GaitProblem: packing, batching, dtypes, gradients, static ends and evaluate_at."""
 
+import math
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -285,10 +287,30 @@ def test_cart_table_com_puts_the_point_mass_zmp_on_the_reference(skel):
 
 def test_balanced_guess_keeps_the_zmp_near_the_bos(skel):
     # the cart-table plan brings the guess's ZMP within centimetres of every stage's BOS;
-    # the kinematic pelvis path alone leaves it tens of centimetres out
+    # the kinematic pelvis path alone leaves it tens of centimetres out (without the lean
+    # on inclines, which trades some of this ZMP accuracy for reachable ankles: see below)
     P = make_problem(skel, slopes=(0.0, 0.15), settings=ProblemSettings(segments_per_stage=6),
                      x_final=[0.5, 0.0, 0.0])
-    vb = P.violations(P.evaluate(initial_guess(P)))["zmp"]
-    vk = P.violations(P.evaluate(initial_guess(P, balance=False)))["zmp"]
+    vb = P.violations(P.evaluate(initial_guess(P, lean=False)))["zmp"]
+    vk = P.violations(P.evaluate(initial_guess(P, balance=False, lean=False)))["zmp"]
     assert vb.max() < 0.02
     assert (vb < 0.25 * vk).all()
+
+
+def test_guess_on_an_incline_stands_upright_and_keeps_the_feet_reachable(skel):
+    # on a 0.3 incline the guess pitches the pelvis by atan(0.3) (trunk along -g) and aims
+    # the ZMP downhill of the feet, so the COM stays between the feet: both the ZMP and
+    # the joint limits (the ankles, which fold when the pelvis is pushed uphill of the
+    # front foot) end far closer to feasible than with the level-ground guess
+    P = make_problem(skel, slopes=(0.3,), settings=ProblemSettings(segments_per_stage=6))
+    x = initial_guess(P)
+    ev = P.evaluate(x)
+    tilt = ev.q[..., skel.dof_index("pelvis_tilt")]
+    assert torch.allclose(tilt, torch.full_like(tilt, math.atan(0.3)), atol=1e-3)
+    ev_flat = P.evaluate(initial_guess(P, lean=False))
+    v, v_flat = P.violations(ev), P.violations(ev_flat)
+    assert float(v["zmp"]) < 0.7 * float(v_flat["zmp"])
+    assert float(v["joint_limits"]) < 0.5 * float(v_flat["joint_limits"])
+    # level ground: lean changes nothing
+    P0 = make_problem(skel, slopes=(0.0,), settings=ProblemSettings(segments_per_stage=6))
+    assert torch.equal(initial_guess(P0), initial_guess(P0, lean=False))

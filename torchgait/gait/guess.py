@@ -55,7 +55,8 @@ def _hermite(t: torch.Tensor, tk: torch.Tensor, vk: torch.Tensor) -> torch.Tenso
 def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: float = 1.0,
                   lift: float = 0.05, heel_pitch: float = 0.35, fit_samples: int = 16,
                   arm_swing: float = 0.6, balance: bool = True,
-                  balance_passes: int = 3, pelvis_smoothing: float = 0.08) -> torch.Tensor:
+                  balance_passes: int = 3, pelvis_smoothing: float = 0.08,
+                  lean: bool = True) -> torch.Tensor:
     """Design vector x (B, n_var) of a walking-like motion for every variant.
 
     Args:
@@ -69,6 +70,11 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: f
             a reference path inside the BOS (step 3b); False keeps the kinematic pelvis path.
         balance_passes: pelvis corrections that make the multi-body COM follow the plan.
         pelvis_smoothing: width [s] of the Gaussian kernel that smooths the pelvis height.
+        lean: on an incline, pitch the pelvis (and the trunk above it) so that the trunk is
+            upright in the world, along -g, as people stand on a slope; the legs and feet
+            stay on the slope (the ankles take the difference), and aim the ZMP downhill of
+            the feet's middle (inside the BOS) by the COM offset that an upright body has
+            there, so that the COM stays between the feet.
     """
     P, sk = problem, problem.skel
     B, G, D = P.B, P.G, P.D
@@ -141,6 +147,20 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: f
                                 bz - lx * sn + lz * c], -1)
         pitch[f] = ph
 
+    # the pelvis pitch that makes the trunk upright along -g (Eq. 42: g = -G (sin a, 0, cos a))
+    tilt = torch.atan2(-P.gravity[:, 0], -P.gravity[:, 2]) if lean else torch.zeros(B, **opts)
+    ca, sa = torch.cos(tilt)[:, None], torch.sin(tilt)[:, None]          # (B, 1)
+    hip_w = {s_: torch.stack([ca[:, 0] * h[:, 0] + sa[:, 0] * h[:, 2], h[:, 1],
+                              -sa[:, 0] * h[:, 0] + ca[:, 0] * h[:, 2]], -1)
+             for s_, h in hip_off.items()}                          # R_y(a) hip offset (B, 3)
+    support = {}
+    for f in "LR":
+        m = torch.ones(M, dtype=torch.bool, device=sk.device)
+        for g, st in enumerate(stages):
+            if swing_of(st, f):
+                m &= stage_of != g
+        support[f] = m
+
     # pelvis waypoints: above the middle of the two footholds at every stage boundary (both
     # feet are down there), and at mid single support swayed over the stance foot
     ymid = 0.5 * (ankle_y["L"] + ankle_y["R"])
@@ -162,16 +182,13 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: f
         """Joint angles (B, M, D) with the pelvis at (px, py) (B, M) and the feet on their paths."""
         # height: as high as both supporting legs reach with the knee slightly bent (so the
         # pelvis bobs: lower in double support), never above a comfortable stance height
-        pz = (ankle_h + 0.985 * leg - hip_off["l"][:, 2])[:, None].expand(B, M).clone()
+        pz = (ankle_h + 0.985 * leg - hip_w["l"][:, 2])[:, None].expand(B, M).clone()
         for f, s_ in (("L", "l"), ("R", "r")):
-            support = torch.ones(M, dtype=torch.bool, device=sk.device)
-            for g, st in enumerate(stages):
-                if swing_of(st, f):
-                    support &= stage_of != g
-            dxy2 = (ankle[f][..., 0] - px) ** 2 + (ankle[f][..., 1] - py - hip_off[s_][:, 1:2]) ** 2
+            dxy2 = (ankle[f][..., 0] - px - hip_w[s_][:, 0:1]) ** 2 \
+                + (ankle[f][..., 1] - py - hip_w[s_][:, 1:2]) ** 2
             z_f = ankle[f][..., 2] + torch.sqrt(((0.975 * leg[:, None]) ** 2 - dxy2).clamp(min=1e-4)) \
-                - hip_off[s_][:, 2:3]
-            pz = torch.where(support[None], torch.minimum(pz, z_f), pz)
+                - hip_w[s_][:, 2:3]
+            pz = torch.where(support[f][None], torch.minimum(pz, z_f), pz)
         if smooth_pelvis:
             # the reach-limited height has kinks (large vertical accelerations, which move
             # the ZMP): smooth it with a Gaussian kernel in time, staying below the reach
@@ -183,10 +200,14 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: f
 
         q = torch.zeros(B, M, D, **opts)
         q[..., di("pelvis_tx")], q[..., di("pelvis_ty")], q[..., di("pelvis_tz")] = px, py, pz
-        pelvis = torch.stack([px, py, pz], -1)
         sgn = lambda name: float(sk.dof_axis[di(name)].sum())  # noqa: E731  (axes are +-unit)
+        q[..., di("pelvis_tilt")] = (tilt / sgn("pelvis_tilt"))[:, None]
+        pelvis = torch.stack([px, py, pz], -1)
         for f, s in (("L", "l"), ("R", "r")):
-            d = ankle[f] - (pelvis + hip_off[s][:, None])
+            d = ankle[f] - (pelvis + hip_w[s][:, None])
+            # the leg's IK in the pitched pelvis frame: R_y(-a) d
+            d = torch.stack([ca * d[..., 0] - sa * d[..., 2], d[..., 1],
+                             sa * d[..., 0] + ca * d[..., 2]], -1)
             ell = torch.sqrt(d[..., 1] ** 2 + d[..., 2] ** 2)
             alpha = torch.atan2(d[..., 1], -d[..., 2])           # rotation about +x
             r = torch.sqrt(d[..., 0] ** 2 + ell ** 2).clamp(max=0.995 * (thigh + shank)[:, None])
@@ -200,7 +221,7 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: f
             q[..., di(f"hip_abduction_{s}")] = alpha / sgn(f"hip_abduction_{s}")
             q[..., di(f"hip_extension_{s}")] = th1
             q[..., di(f"knee_extension_{s}")] = -flex
-            q[..., di(f"ankle_plantarflexion_{s}")] = pitch[f] - th2
+            q[..., di(f"ankle_plantarflexion_{s}")] = pitch[f] - tilt[:, None] - th2
             q[..., di(f"toe_extension_{s}")] = pitch[f]
             q[..., di(f"ankle_inversion_{s}")] = -alpha / sgn(f"ankle_inversion_{s}")
         # arms swing opposite to the legs; elbows slightly bent
@@ -219,7 +240,11 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: f
         # multi-body COM of the posture follows that plan
         kin = forward_kinematics(sk, q)
         com = whole_body_com(sk, kin)[0]                                    # (B, M, 3)
-        p_ref = _zmp_reference(P, kin.point_pos, tt, stage_of, T_stage)     # (B, M, 2)
+        # on an incline the ZMP sits downhill of the COM by z g_xy / G: aim the ZMP that
+        # far downhill (inside the BOS), so that the COM stays over the middle of the feet
+        shift = com[..., 2].mean(1, keepdim=True) * P.gravity[:, :2] / -P.gravity[:, 2:3]
+        p_ref = _zmp_reference(P, kin.point_pos, tt, stage_of, T_stage,
+                               shift if lean else None)                      # (B, M, 2)
         zc = fit_control_points(knots, tt, seg, com[..., 2:])
         _, _, zdd = spline.evaluate(zc, knots, tt, seg)
         target = _cart_table_com(knots, tt, seg, p_ref, com[..., 2], zdd[..., 0], P.gravity)
@@ -245,32 +270,46 @@ def _interp(t: torch.Tensor, tk: torch.Tensor, vk: torch.Tensor) -> torch.Tensor
 
 
 def _zmp_reference(P: GaitProblem, points: torch.Tensor, tt: torch.Tensor, stage_of: torch.Tensor,
-                   T_stage: torch.Tensor) -> torch.Tensor:
+                   T_stage: torch.Tensor, shift: torch.Tensor | None = None,
+                   margin: float = 0.03) -> torch.Tensor:
     """A ZMP path (B, M, 2) inside every stage's BOS, at the dense times tt (B, M).
 
     points: (B, M, P, 3) foot points of the guess. In single support the reference sits at
     the centroid of the stance foot's contact points; in double support it moves linearly
     from the last stance foot to the next; a walk that starts (ends) in double support
     starts (ends) at rest midway between the two feet.
+    shift (B, 2) [m] moves every waypoint (on an incline: downhill, by the offset that puts
+    the COM over the middle of its support, -z g_xy / G); a shifted waypoint is clamped
+    along x into its support's extent, `margin` inside its rearmost and frontmost points.
     """
     contact = P.plan.contact.to(points.device)                  # (G, P)
     foot = torch.tensor([n[0] == "L" for n in P.skel.point_names], device=points.device)
     stages = P.plan.stages
     G = len(stages)
 
+    def mid_sample(g: int) -> int:
+        return int((stage_of == g).nonzero()[(stage_of == g).sum() // 2])
+
     def centroid(g: int, side: str) -> torch.Tensor:            # (B, 2) at the stage's middle
         sel = contact[g] & (foot if side == "L" else ~foot)
-        j = int((stage_of == g).nonzero()[(stage_of == g).sum() // 2])
-        return points[:, j, sel, :2].mean(1)
+        return points[:, mid_sample(g), sel, :2].mean(1)
+
+    def shifted(c: torch.Tensor, g: int) -> torch.Tensor:
+        if shift is None:
+            return c
+        xs = points[:, mid_sample(g), contact[g], 0]               # (B, P_g)
+        lo, hi = xs.min(1).values + margin, xs.max(1).values - margin
+        c = c + shift
+        return torch.stack([torch.minimum(torch.maximum(c[:, 0], lo), hi), c[:, 1]], -1)
 
     wt, wv = [], []
     for g, s in enumerate(stages):
         if s.endswith("SS"):
-            c = centroid(g, s[0])
+            c = shifted(centroid(g, s[0]), g)
             wt += [T_stage[:, g], T_stage[:, g + 1]]
             wv += [c, c]
         elif g == 0 or g == G - 1:
-            c = 0.5 * (centroid(g, "L") + centroid(g, "R"))
+            c = shifted(0.5 * (centroid(g, "L") + centroid(g, "R")), g)
             wt.append(T_stage[:, 0] if g == 0 else T_stage[:, G])
             wv.append(c)
     return _interp(tt, torch.stack(wt, 1), torch.stack(wv, 1))
