@@ -38,3 +38,66 @@ def test_warm_start_reproduces_the_design(tmp_path):
     x2 = warm_start_x(P, path)
     assert x2.shape == x.shape
     assert torch.allclose(x2[2], x[2], atol=1e-9)
+
+
+def _result(P, x, status):
+    from torchgait.solve.penalty import SolveResult
+    with torch.no_grad():
+        ev = P.evaluate(x)
+    B = P.B
+    zeros = torch.zeros(B, dtype=torch.long)
+    return SolveResult(x.clone(), list(status), zeros.clone(), zeros.clone(), zeros.clone(),
+                       torch.ones(B, dtype=x.dtype), P.violations(ev), P.weighted_cost(ev), 0.0)
+
+
+def test_polish_phase_keeps_a_feasible_motion_and_labels_it_by_its_cost():
+    from torchgait.api import _polish
+    from torchgait.solve.penalty import SolverSettings
+
+    variants = expand_variants(config_from_dict(TINY))[:3]
+    P = build_problem(variants)
+    g = torch.Generator().manual_seed(1)
+    x = initial_guess(P)
+    x = x + 0.05 * torch.randn(x.shape, generator=g, dtype=x.dtype)   # a tilted trunk: cost > 0
+    res = _result(P, x, ["converged", "max_iter", "infeasible"])
+    assert (res.cost > 0).all()
+    calls = []
+
+    def run(sub, x0, settings, progress=None):
+        # a stand-in for the inner solve that reaches tolerance for both variants: variant 1
+        # hardly moves (the same cost), variant 2 moves far (another cost)
+        calls.append((sub.B, sub.settings.cost_weights))
+        out = _result(sub, x0, ["converged", "converged"])
+        out.x[0] = x0[0] + 1e-9
+        out.x[1] = x0[1] + 0.3 * torch.randn(x0[1].shape, generator=g, dtype=x0.dtype)
+        out.iterations += 2
+        return out
+
+    _polish(P, res, SolverSettings(), run, None)
+    assert calls == [(2, {})]                      # only the two stopped variants, no cost
+    assert torch.equal(res.x[0], x[0]) and res.status[0] == "converged"
+    assert torch.allclose(res.x[1], x[1] + 1e-9, rtol=0, atol=1e-12)
+    assert res.status[1:] == ["converged", "max_iter"]   # a cost change is not the optimum
+    assert res.iterations.tolist() == [0, 2, 2]
+    # a polish that fails leaves the motion and the status as they were
+    res = _result(P, x, ["converged", "max_iter", "infeasible"])
+    _polish(P, res, SolverSettings(), lambda sub, x0, s, progress=None: _result(
+        sub, x0 + 1.0, ["max_iter", "infeasible"]), None)
+    assert torch.equal(res.x, x) and res.status == ["converged", "max_iter", "infeasible"]
+
+
+def test_polish_phase_runs_the_real_solver_on_the_stopped_variants_only():
+    from torchgait.api import _polish
+    from torchgait.solve.gauss_newton import solve_batch_lm
+    from torchgait.solve.penalty import SolverSettings
+
+    variants = expand_variants(config_from_dict(TINY))[:2]
+    P = build_problem(variants)
+    x = initial_guess(P)
+    res = _result(P, x, ["converged", "max_iter"])
+    _polish(P, res, SolverSettings(max_evals=3, max_iter=2), solve_batch_lm, None)
+    assert torch.equal(res.x[0], x[0]) and res.status[0] == "converged"
+    assert int(res.iterations[1]) > 0 and res.status[1] in ("max_iter", "converged")
+    with torch.no_grad():
+        v = P.violations(P.evaluate(res.x))
+    assert all(torch.equal(v[k], res.violation[k]) for k in v)

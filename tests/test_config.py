@@ -158,6 +158,9 @@ BAD = {
     "d_min 0": ({"gait": {"d_min": 0}}, ["gait.d_min = 0", "must be a number > 0 [s]"]),
     "friction 0": ({"surface": {"friction": 0.0}}, ["surface.friction = 0.0", "> 0"]),
     "rho_growth 1": ({"solver": {"rho_growth": 1}}, ["solver.rho_growth = 1", "> 1"]),
+    "polish rtol": ({"solver": {"polish_cost_rtol": -0.1}},
+                    ["solver.polish_cost_rtol = -0.1", ">= 0"]),
+    "polish phase": ({"solver": {"polish_phase": "yes"}}, ["solver.polish_phase = 'yes'"]),
     "negative cost": ({"cost": {"utp": -1}}, ["cost.utp = -1", ">= 0"]),
     "unknown cost term": ({"cost": {"jerk": 1}}, ["cost.jerk = 1", "unknown key in cost"]),
     "length factor 3": ({"model": {"anthropometry": {"length_factors": {"thigh": 3}}}},
@@ -391,7 +394,8 @@ def test_names_match_the_torch_side():
     ss = SolverSettings()
     shared = {f.name for f in dataclasses.fields(C.SolverSection)} & {
         f.name for f in dataclasses.fields(SolverSettings)}
-    assert shared >= {"method", "rho_init", "rho_growth", "rho_max", "max_outer", "history"}
+    assert shared >= {"method", "rho_init", "rho_growth", "rho_max", "max_outer", "history",
+                      "polish_phase", "polish_cost_rtol", "feasibility_phase", "homotopy"}
     for k in shared:
         assert getattr(C.SolverSection(), k) == getattr(ss, k), k
 

@@ -51,6 +51,7 @@ def solver_settings(cfg: RunConfig) -> SolverSettings:
     s = cfg.solver
     return SolverSettings(method=s.method, inner=s.inner, kinematic_phase=s.kinematic_phase,
                           feasibility_phase=s.feasibility_phase, homotopy=tuple(s.homotopy),
+                          polish_phase=s.polish_phase, polish_cost_rtol=s.polish_cost_rtol,
                           rho_init=s.rho_init, rho_growth=s.rho_growth,
                           rho_max=s.rho_max, max_outer=s.max_outer, max_inner=s.max_inner,
                           max_iter=s.max_iter, max_evals=s.max_evals, history=s.history)
@@ -179,8 +180,10 @@ def _tagged(progress, phase: str):
 
 
 def _phase_problem(P: GaitProblem, **changes) -> GaitProblem:
-    return GaitProblem(P.skel, P.plan, P.gravity, P.x_init, P.x_final, P.mu, P.d_min,
-                       P.y_max, replace(P.settings, **changes))
+    Q = GaitProblem(P.skel, P.plan, P.gravity, P.x_init, P.x_final, P.mu, P.d_min,
+                    P.y_max, replace(P.settings, **changes))
+    Q.lever = P.lever  # the same variable scaling: a design vector means the same motion
+    return Q
 
 
 def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, progress=None):
@@ -191,7 +194,9 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
         least-squares problem whose solution is a motion that meets the constraints; first
         with the segment accelerations scaled by each of settings.homotopy (0: the
         quasi-static walk, whose ZMP is the COM's projection), then with the full dynamics;
-    full: the cost under every constraint (augmented Lagrangian).
+    full: the cost under every constraint (augmented Lagrangian);
+    polish (settings.polish_phase): the variants whose full phase stopped short of
+        tolerance, without the cost, from where they stopped (see SolverSettings).
     The cost pulls a motion away from the constraints much less from a feasible start than
     from a guess. Iterations, evaluations and wall time of all phases are summed; the status
     is the full phase's. A variant whose full phase ends worse than tolerance while its
@@ -222,9 +227,40 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
         res.iterations = res.iterations + r.iterations
         res.evaluations = res.evaluations + r.evaluations
         res.wall_time += r.wall_time
+    if settings.polish_phase:
+        _polish(P, res, settings, run, progress)
     if feas is not None:
         _keep_feasible(P, res, feas)
     return res
+
+
+def _polish(P: GaitProblem, res, settings: SolverSettings, run, progress) -> None:
+    """The polish phase (SolverSettings.polish_phase), in place on the full phase's result."""
+    todo = [b for b, st in enumerate(res.status) if st in ("max_iter", "infeasible")]
+    if not todo:
+        return
+    sub = P.select(todo)
+    pol = run(_phase_problem(sub, cost_weights={}), res.x[todo], settings,
+              progress=_tagged(progress, "polish"))
+    with torch.no_grad():
+        cost = sub.weighted_cost(sub.evaluate(pol.x))
+    for j, b in enumerate(todo):
+        res.iterations[b] += pol.iterations[j]
+        res.evaluations[b] += pol.evaluations[j]
+        if pol.status[j] == "converged":
+            res.x[b] = pol.x[j]
+            same = float(cost[j]) <= (1 + settings.polish_cost_rtol) * float(res.cost[b]) + 1e-12
+            res.status[b] = "converged" if same else "max_iter"
+    res.wall_time += pol.wall_time
+    _refresh(P, res)
+
+
+def _refresh(P: GaitProblem, res) -> None:
+    """Violations and cost of res.x (after a phase replaced some variants' motions)."""
+    with torch.no_grad():
+        ev = P.evaluate(res.x)
+        res.violation = P.violations(ev)
+        res.cost = P.weighted_cost(ev)
 
 
 def _keep_feasible(P: GaitProblem, res, feas) -> None:
@@ -237,10 +273,7 @@ def _keep_feasible(P: GaitProblem, res, feas) -> None:
         if st != "converged" and float(w_feas[b]) <= 1.0 < float(w_full[b]):
             res.x[b] = feas.x[b]
             res.status[b] = "max_iter"
-    with torch.no_grad():
-        ev = P.evaluate(res.x)
-        res.violation = P.violations(ev)
-        res.cost = P.weighted_cost(ev)
+    _refresh(P, res)
 
 
 def solve(config: RunConfig, **kw) -> Solution:

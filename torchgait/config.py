@@ -215,6 +215,8 @@ class SolverSection:
     kinematic_phase: bool = False
     feasibility_phase: bool = True
     homotopy: tuple = ()
+    polish_phase: bool = True
+    polish_cost_rtol: float = 0.01
     rho_init: float = 10.0
     rho_growth: float = 4.0
     rho_max: float = 1.0e9
@@ -547,6 +549,8 @@ _SCHEMA: dict[str, Any] = {
         "kinematic_phase": _bool,
         "feasibility_phase": _bool,
         "homotopy": _inertia_scales,
+        "polish_phase": _bool,
+        "polish_cost_rtol": _num(ge=0),
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),
         "rho_max": _POSITIVE,

@@ -45,6 +45,11 @@ class SolverSettings:
         nonlinear least-squares feasibility problem), then the full problem from there.
     homotopy: inertia scales in [0, 1) solved, in order, before the feasibility phase proper
         (GaitProblem's ProblemSettings.inertia_scale): 0 is the quasi-static walk.
+    polish_phase: a variant whose full phase stops short of tolerance (max_iter or
+        infeasible) is solved once more without the cost, from where it stopped; the
+        polished motion is kept when it meets every tolerance, as `converged` when its cost
+        is within polish_cost_rtol of the full phase's (the same local optimum, corrected
+        onto the constraints), else as `max_iter` (feasible, not optimal).
     rho_init, rho_growth, rho_max: penalty weight schedule (per variant).
     feas_reduction: rho grows unless the worst violation fell below this fraction of the last.
     max_outer: multiplier / weight updates per variant. max_inner: inner iterations per update
@@ -65,6 +70,8 @@ class SolverSettings:
     kinematic_phase: bool = False
     feasibility_phase: bool = True
     homotopy: tuple = ()
+    polish_phase: bool = True
+    polish_cost_rtol: float = 0.01
     rho_init: float = 10.0
     rho_growth: float = 4.0
     rho_max: float = 1e9
@@ -89,6 +96,8 @@ class SolverSettings:
             raise ValueError(f"inner = {self.inner!r}: allowed 'lm' or 'lbfgs'")
         if not all(0.0 <= h < 1.0 for h in self.homotopy):
             raise ValueError(f"homotopy = {self.homotopy!r}: inertia scales must be in [0, 1)")
+        if not self.polish_cost_rtol >= 0:
+            raise ValueError(f"polish_cost_rtol = {self.polish_cost_rtol!r}: must be >= 0")
         for k in ("rho_init", "rho_growth", "rho_max", "cost_scale", "first_step"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"{k} = {getattr(self, k)!r}: must be > 0")
