@@ -5,15 +5,19 @@ kinematics, then into spline control points by least squares:
   1. footholds from the LT1 start/end targets and the stepping plan (equal steps);
   2. each foot flat on its foothold while in contact, a min-jerk arc with a
      5 cm lift while it swings (single support of the other foot);
-  3. the pelvis upright, its x moving over the stance foot during single support
+  3. the pelvis upright (on an incline pitched so that the trunk stands along -g),
+     its x moving over the stance foot during single support
      and between feet in double support, its y over the stance foot, its height
      set so that the legs reach both footholds in double support;
   4. analytic leg IK (hip abduction in the frontal plane, hip/knee in the leg
      plane, ankle keeping the foot flat), arms swinging opposite to the legs;
   5. a least-squares fit of the spline control points to these histories, on
      dense samples, with the guessed stage durations.
-The guess is kinematically close to feasible (feet flat and still in contact),
-not dynamically: the solver then moves the ZMP into the BOS.
+  3b. (balance, the default) the pelvis moved until the whole-body COM follows a
+     cart-table plan whose ZMP follows a path inside every BOS (on an incline aimed
+     downhill of the feet, where an upright body's ZMP falls).
+The guess is kinematically close to feasible (feet flat and still in contact) and its
+ZMP stays near the BOS; the solver does the rest.
 This expects the kim2008 topology (DOF names of configs/models/kim2008.yaml).
 """
 
