@@ -244,6 +244,7 @@ def _polish(P: GaitProblem, res, settings: SolverSettings, run, progress) -> Non
               progress=_tagged(progress, "polish"))
     with torch.no_grad():
         cost = sub.weighted_cost(sub.evaluate(pol.x))
+    kept = False
     for j, b in enumerate(todo):
         res.iterations[b] += pol.iterations[j]
         res.evaluations[b] += pol.evaluations[j]
@@ -251,12 +252,15 @@ def _polish(P: GaitProblem, res, settings: SolverSettings, run, progress) -> Non
             res.x[b] = pol.x[j]
             same = float(cost[j]) <= (1 + settings.polish_cost_rtol) * float(res.cost[b]) + 1e-12
             res.status[b] = "converged" if same else "max_iter"
+            kept = True
     res.wall_time += pol.wall_time
-    _refresh(P, res)
+    if kept:
+        _refresh(P, res)
 
 
 def _refresh(P: GaitProblem, res) -> None:
-    """Violations and cost of res.x (after a phase replaced some variants' motions)."""
+    """Violations {family: (B,)} and cost (B,) of res.x (B, n), after a phase replaced some
+    variants' motions (a phase's own result already holds those of its x)."""
     with torch.no_grad():
         ev = P.evaluate(res.x)
         res.violation = P.violations(ev)
@@ -269,11 +273,14 @@ def _keep_feasible(P: GaitProblem, res, feas) -> None:
         return torch.stack([v / P.settings.tol(k) for k, v in r.violation.items()]).max(0).values
 
     w_full, w_feas = worst(res), worst(feas)
+    kept = False
     for b, st in enumerate(res.status):
         if st != "converged" and float(w_feas[b]) <= 1.0 < float(w_full[b]):
             res.x[b] = feas.x[b]
             res.status[b] = "max_iter"
-    _refresh(P, res)
+            kept = True
+    if kept:
+        _refresh(P, res)
 
 
 def solve(config: RunConfig, **kw) -> Solution:
