@@ -99,6 +99,13 @@ def test_solve_writes_every_output_and_resumes(tmp_path, capsys):
         assert {p.name for p in (d / "plots").iterdir()} >= {"zmp_plan.png", "durations.png"}
         r = np.load(d / "results.npz", allow_pickle=False)
         assert r["q"].shape[1] == 31
+        # where each family's worst violation sits, and one line per unconverged variant
+        ratios = {k: v / s["tolerance"][k] for k, v in s["max_violation"].items()}
+        worst = max(ratios, key=ratios.get)
+        assert s["worst_at"][worst]["value"] == pytest.approx(s["max_violation"][worst])
+        if s["status"] != "converged":
+            line = next(ln for ln in stdout.splitlines() if ln.startswith(f"{s['name']}: worst "))
+            assert f"worst {worst} " in line and f"({ratios[worst]:.2f}x tol)" in line
     if code == 1:
         assert "did not converge" in err
     # a second run skips converged variants only and ends the same way

@@ -125,6 +125,7 @@ class Solution:
             sub = P.select([b])
             ev = sub.evaluate(R.x[b:b + 1])
             viol = {k: float(a[0]) for k, a in sub.violations(ev).items()}
+            where = sub.worst_locations(ev, 0)
             tilt_deg = float((ev.tilt[0] * ev.weights[0]).sum() / ev.weights[0].sum()) * 180 / np.pi
         out = {
             "name": v.name,
@@ -138,6 +139,7 @@ class Solution:
             "stage_durations": ev.stage_durations[0].tolist(),
             "max_violation": viol,
             "tolerance": {k: P.settings.tol(k) for k in viol},
+            "worst_at": where,
             "iterations": int(R.iterations[b]),
             "evaluations": int(R.evaluations[b]),
             "outer_iterations": int(R.outer[b]),

@@ -72,6 +72,22 @@ SUMMARY_COLUMNS = ("name", "status", "cost", "mean_trunk_tilt_deg", "total_time"
                    "worst_violation_ratio", "iterations", "evaluations", "wall_time_batch")
 
 
+def describe_worst(summary: dict) -> str:
+    """One line: a variant's worst family, how far over tolerance, and where it sits."""
+    from .gait.constraints import FAMILIES
+
+    k, ratio = _worst(summary)
+    loc = summary.get("worst_at", {}).get(k, {})
+    value, unit = summary["max_violation"][k], FAMILIES[k].unit
+    shown = f"{value * 1e3:.3g} mm" if unit == "m" else f"{value:.3g} {unit}"
+    where = ""
+    if "sample" in loc:
+        where = f" at t = {loc['time']:.2f} s (sample {loc['sample']}, {loc['stage']})"
+    if loc.get("item"):
+        where += f", {loc['item']}"
+    return f"{summary['name']}: worst {k} {shown} ({ratio:.2f}x tol){where}"
+
+
 def _worst(summary: dict):
     ratios = {k: v / summary["tolerance"][k] for k, v in summary["max_violation"].items()}
     k = max(ratios, key=ratios.get)
@@ -206,6 +222,9 @@ def cmd_solve(args) -> int:
               f"{r['wall_time_batch']:>7.1f}")
         if r["status"] != "converged":
             bad.append(r["name"])
+    for r in ordered:
+        if r["status"] != "converged":
+            print(describe_worst(r))
     print(f"\nresults in {out_dir} (summary.csv, one folder per variant)")
     if bad:
         print(f"{len(bad)} of {len(ordered)} variant(s) did not converge: {', '.join(bad)}",

@@ -314,3 +314,32 @@ def test_guess_on_an_incline_stands_upright_and_keeps_the_feet_reachable(skel):
     # level ground: lean changes nothing
     P0 = make_problem(skel, slopes=(0.0,), settings=ProblemSettings(segments_per_stage=6))
     assert torch.equal(initial_guess(P0), initial_guess(P0, lean=False))
+
+
+def test_worst_locations_name_the_instant_and_the_item_that_is_violated(skel):
+    # a guess whose final toe target is 0.3 m off to the side, and one control point of
+    # the right knee pushed 1 rad past its upper limit
+    P = make_problem(skel, slopes=(0.0,), x_final=[-0.5, 0.3, 0.0])
+    x = initial_guess(P)
+    ctrl, d_stage, d_outer = P.unpack(x)
+    knee = P.skel.dof_names.index("knee_extension_r")
+    j = 4                                   # an interior control point
+    ctrl = ctrl.clone()
+    ctrl[0, knee, j] = P.skel.dof_upper[knee] + 1.0
+    x = P.pack(ctrl, d_stage, d_outer)
+    with torch.no_grad():
+        ev = P.evaluate(x)
+    where = P.worst_locations(ev, 0)
+    viol = P.violations(ev)
+    for fam, loc in where.items():
+        assert loc["value"] == pytest.approx(float(viol[fam][0]), abs=1e-15), fam
+    toe = where["toe_target"]
+    assert toe["item"] == "LT1 y at the end" and toe["sample"] == P.N - 1
+    assert toe["value"] == pytest.approx(0.3, abs=0.05)
+    lim = where["joint_limits"]
+    assert lim["item"] == "upper limit of knee_extension_r"
+    # a cubic B-spline's control point j moves the segments j-3 .. j (one sample each here)
+    assert j - 3 <= lim["sample"] <= j
+    assert lim["stage"] == P.plan.stages[int(P.sample_stage[lim["sample"]])]
+    assert lim["time"] == pytest.approx(float(ev.t[0, lim["sample"]]))
+    assert where["duration"] == {"value": 0.0}

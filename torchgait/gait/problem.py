@@ -333,6 +333,67 @@ class GaitProblem:
             out[k] = v.max(-1).values if v.shape[-1] else torch.zeros_like(r[:, 0])
         return out
 
+    def worst_locations(self, ev: Evaluation, b: int = 0) -> dict:
+        """Where each family's worst violation of variant b sits: {family: dict}.
+
+        Each dict has `value` (the max violation, in the family's unit), `item` (what is
+        violated: a foot point and axis, a DOF and bound, a BOS edge, a toe coordinate, a
+        stage; None for the scalar yaw and friction rows), and for the families defined at
+        samples `sample`, `time` [s] and `stage`. A family with no violation gets value 0
+        and no location. This is what a stalled solve's summary reports besides its
+        per-family maxima, so that a user sees at which instant and on which point or joint
+        it stalled.
+        """
+        N, D, pn, dn = self.N, self.D, self.skel.point_names, self.skel.dof_names
+        P = len(pn)
+        stages = self.plan.stages
+
+        def at(j):
+            return {"sample": j, "time": float(ev.t[b, j]),
+                    "stage": stages[int(self.sample_stage[j])]}
+
+        out = {}
+        for fam, r in ev.residuals.items():
+            r = r[b]
+            v = r.abs() if C.FAMILIES[fam].kind == "eq" else r.clamp(min=0)
+            if v.numel() == 0 or not float(v.max()) > 0:
+                out[fam] = {"value": 0.0}
+                continue
+            i = int(v.argmax())
+            loc: dict = {"value": float(v[i])}
+            if fam == "zmp":
+                j, e = divmod(i, self.bos_edges.shape[1])
+                a, c = self.bos_edges[j, e].tolist()
+                loc.update(at(j), item=f"edge {pn[a]}-{pn[c]}")
+            elif fam == "fca":
+                j, e = divmod(i, len(C.FCA_TRIPLES))
+                p, a, c = C.FCA_TRIPLES[e]
+                loc.update(at(j), item=f"{p} against edge {a}-{c}")
+            elif fam == "joint_limits":
+                j, rem = divmod(i, 2 * D)
+                side, d = divmod(rem, D)
+                loc.update(at(j), item=f"{('lower', 'upper')[side]} limit of {dn[d]}")
+            elif fam == "toe_target":
+                end, ax = divmod(i, 3)
+                loc.update(at(N - 1 if end else 0), item=f"LT1 {'xyz'[ax]} at the "
+                                                         f"{('start', 'end')[end]}")
+            elif fam in ("static_velocity", "static_acceleration"):
+                end, d = divmod(i, D)
+                loc.update(at(N - 1 if end else 0), item=dn[d])
+            elif fam in ("yaw", "friction"):
+                loc.update(at(i), item=None)
+            elif fam in ("contact_slip", "contact_drift"):
+                j, rem = divmod(i, 2 * P)
+                p, ax = divmod(rem, 2)
+                loc.update(at(j), item=f"{pn[p]} {'xy'[ax]}")
+            elif fam in ("contact_height", "swing_clearance"):
+                j, p = divmod(i, P)
+                loc.update(at(j), item=pn[p])
+            elif fam == "duration":
+                loc.update(item=f"stage {i} ({stages[i]})")
+            out[fam] = loc
+        return out
+
     def select(self, index) -> GaitProblem:
         """The sub-problem of variants `index` (list of ints)."""
         index = list(index)
