@@ -221,14 +221,13 @@ def cmd_solve(args) -> int:
               f"{r['total_time']:>7.2f} {k + f' {ratio:.2f}':>22} {r['iterations']:>6} "
               f"{r['wall_time_batch']:>7.1f}")
         if r["status"] != "converged":
-            bad.append(r["name"])
-    for r in ordered:
-        if r["status"] != "converged":
-            print(describe_worst(r))
+            bad.append(r)
+    for r in bad:
+        print(describe_worst(r))
     print(f"\nresults in {out_dir} (summary.csv, one folder per variant)")
     if bad:
-        print(f"{len(bad)} of {len(ordered)} variant(s) did not converge: {', '.join(bad)}",
-              file=sys.stderr)
+        print(f"{len(bad)} of {len(ordered)} variant(s) did not converge: "
+              f"{', '.join(r['name'] for r in bad)}", file=sys.stderr)
         return EXIT_NOT_CONVERGED
     return EXIT_OK
 

@@ -143,6 +143,12 @@ def softplus_inv(y: torch.Tensor) -> torch.Tensor:
     return y + torch.log(-torch.expm1(-y))
 
 
+def _violation_rows(family: str, r: torch.Tensor) -> torch.Tensor:
+    """Per-row violation of a family's residuals r (..., m): |r| for an equality, its
+    positive part for an inequality."""
+    return r.abs() if C.FAMILIES[family].kind == "eq" else r.clamp(min=0)
+
+
 class GaitProblem:
     """B gait variants sharing a stepping plan and a discretisation.
 
@@ -329,7 +335,7 @@ class GaitProblem:
         """{family: (B,) max violation in the family's unit} (positive part for inequalities)."""
         out = {}
         for k, r in ev.residuals.items():
-            v = r.abs() if C.FAMILIES[k].kind == "eq" else r.clamp(min=0)
+            v = _violation_rows(k, r)
             out[k] = v.max(-1).values if v.shape[-1] else torch.zeros_like(r[:, 0])
         return out
 
@@ -354,8 +360,7 @@ class GaitProblem:
 
         out = {}
         for fam, r in ev.residuals.items():
-            r = r[b]
-            v = r.abs() if C.FAMILIES[fam].kind == "eq" else r.clamp(min=0)
+            v = _violation_rows(fam, r[b])
             if v.numel() == 0 or not float(v.max()) > 0:
                 out[fam] = {"value": 0.0}
                 continue
