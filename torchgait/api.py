@@ -49,7 +49,8 @@ def problem_settings(cfg: RunConfig) -> ProblemSettings:
 
 def solver_settings(cfg: RunConfig) -> SolverSettings:
     s = cfg.solver
-    return SolverSettings(method=s.method, inner=s.inner, kinematic_phase=s.kinematic_phase,
+    return SolverSettings(method=s.method, inner=s.inner, lm_step=s.lm_step,
+                          kinematic_phase=s.kinematic_phase,
                           feasibility_phase=s.feasibility_phase, homotopy=tuple(s.homotopy),
                           polish_phase=s.polish_phase, polish_cost_rtol=s.polish_cost_rtol,
                           rho_init=s.rho_init, rho_growth=s.rho_growth,

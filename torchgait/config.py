@@ -212,6 +212,7 @@ class SolverSection:
 
     method: str = "al"
     inner: str = "lm"
+    lm_step: str = "hinge"
     kinematic_phase: bool = False
     feasibility_phase: bool = True
     homotopy: tuple = ()
@@ -546,6 +547,7 @@ _SCHEMA: dict[str, Any] = {
     "solver": {
         "method": _choice("al", "penalty"),
         "inner": _choice("lm", "lbfgs"),
+        "lm_step": _choice("hinge", "active_set"),
         "kinematic_phase": _bool,
         "feasibility_phase": _bool,
         "homotopy": _inertia_scales,

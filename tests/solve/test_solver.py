@@ -98,10 +98,11 @@ def test_violation_falls_by_orders_of_magnitude(skel, inner):
     assert res.status[0] in ("converged", "max_iter", "infeasible")
 
 
-@pytest.mark.parametrize("inner", ["lm", "lbfgs"])
+@pytest.mark.parametrize("inner", ["lm", "lm_active_set", "lbfgs"])
 def test_batched_equals_alone(skel, inner):
-    run = solve_batch_lm if inner == "lm" else solve_batch
-    settings = SolverSettings(max_evals=30 if inner == "lm" else 60, max_inner=10)
+    run = solve_batch if inner == "lbfgs" else solve_batch_lm
+    settings = SolverSettings(max_evals=60 if inner == "lbfgs" else 30, max_inner=10,
+                              lm_step="active_set" if inner == "lm_active_set" else "hinge")
     P = small_problem(skel, slopes=(0.0, 0.15))
     x0 = initial_guess(P)
     both = run(P, x0, settings)
@@ -111,10 +112,11 @@ def test_batched_equals_alone(skel, inner):
         assert (both.x[b] - alone.x[0]).abs().max() < 1e-6
 
 
-@pytest.mark.parametrize("inner", ["lm", "lbfgs"])
+@pytest.mark.parametrize("inner", ["lm", "lm_active_set", "lbfgs"])
 def test_nan_in_one_variant_leaves_others_identical(skel, inner):
-    run = solve_batch_lm if inner == "lm" else solve_batch
-    settings = SolverSettings(max_evals=20 if inner == "lm" else 40, max_inner=10)
+    run = solve_batch if inner == "lbfgs" else solve_batch_lm
+    settings = SolverSettings(max_evals=40 if inner == "lbfgs" else 20, max_inner=10,
+                              lm_step="active_set" if inner == "lm_active_set" else "hinge")
     P = small_problem(skel, slopes=(0.0, 0.15, 0.3))
     x0 = initial_guess(P)
     ref = run(P, x0, settings)
@@ -141,6 +143,8 @@ def test_settings_are_validated():
         SolverSettings(method="newton")
     with pytest.raises(ValueError, match="rho_init"):
         SolverSettings(rho_init=0.0)
+    with pytest.raises(ValueError, match="lm_step"):
+        SolverSettings(lm_step="newton")
 
 
 def test_colored_jacobian_equals_dense(skel):
@@ -166,3 +170,37 @@ def test_kinematic_phase_reaches_millimetres(skel):
     assert res.status[0] == "converged"
     for k, v in res.violation.items():
         assert float(v[0]) <= Pk.settings.tol(k), k
+
+
+def _model(J, F, always, damp, dx):
+    """Value and gradient of 0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx."""
+    r = F + J @ dx
+    r = torch.where(always | (r > 0), r, torch.zeros_like(r))
+    return 0.5 * (r @ r) + 0.5 * (damp * dx) @ dx, J.T @ r + damp * dx
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_active_set_step_minimises_the_piecewise_quadratic_model(seed):
+    # random sparse least squares with equality rows and inequality rows, some of them
+    # inactive at dx = 0 that the plain Gauss-Newton step would push past zero
+    g = torch.Generator().manual_seed(seed)
+    M, n = 40, 12
+    J = torch.randn(M, n, generator=g, dtype=torch.float64)
+    J = J * (torch.rand(M, n, generator=g, dtype=torch.float64) < 0.3)
+    F = torch.randn(M, generator=g, dtype=torch.float64)
+    always = torch.arange(M) < 10
+    damp = torch.full((n,), 1e-2, dtype=torch.float64)
+    Js = J.to_sparse().coalesce()
+    active0 = always | (F > 0)
+    JtJ, gr = _LSQ.masked_normal(Js, active0, F)
+    torch.testing.assert_close(JtJ, J[active0].T @ J[active0])
+    dx = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=50)
+    val, grad = _model(J, F, always, damp, dx)
+    # the model is convex and C1: a zero gradient is its minimum
+    assert grad.abs().max() < 1e-9
+    # the Gauss-Newton step of the rows active at dx = 0 ignores the other inequalities
+    dx_gn = -torch.linalg.solve(JtJ + torch.diag(damp), gr)
+    val_gn, _ = _model(J, F, always, damp, dx_gn)
+    assert val <= val_gn + 1e-12
+    r_gn = F + J @ dx_gn
+    assert bool(((r_gn > 0) & ~active0).any())      # the case the step is for

@@ -72,14 +72,25 @@ class _LSQ:
             out.append((w["total_time"] * ev.stage_durations.sum(-1, keepdim=True) / cs).sqrt())
         return torch.cat(out, 1) if out else ev.t[:, :0]
 
-    def residual(self, sub, x, lam, rho) -> torch.Tensor:
-        """F (B, M) at x (B, n) with multipliers lam (B, R) and weights rho (B,)."""
+    def residual(self, sub, x, lam, rho, clamp: bool = True) -> torch.Tensor:
+        """F (B, M) at x (B, n) with multipliers lam (B, R) and weights rho (B,).
+
+        clamp=False leaves the inequality rows unclamped (sqrt(rho) (r + lambda/rho)), the
+        linearisation the active-set step needs.
+        """
         ev = sub.evaluate(x)
         r = self.merit.residuals(ev)
         sr = rho.sqrt()[:, None]
         shifted = r + lam / rho[:, None]
-        con = torch.where(self.merit.eq, shifted, shifted.clamp(min=0)) * sr
-        return torch.cat([self.cost_residuals(sub, ev), con], 1)
+        if clamp:
+            shifted = torch.where(self.merit.eq, shifted, shifted.clamp(min=0))
+        return torch.cat([self.cost_residuals(sub, ev), shifted * sr], 1)
+
+    def always_active(self, n_rows: int) -> torch.Tensor:
+        """(M,) bool: the rows whose square always enters F (cost rows and equalities)."""
+        eq = self.merit.eq
+        return torch.cat([torch.ones(n_rows - eq.shape[0], dtype=torch.bool,
+                                     device=eq.device), eq])
 
     def _pattern(self, sub, x, lam, rho):
         """(M, n) bool structural pattern of F for sub's residual layout (cached).
@@ -135,7 +146,8 @@ class _LSQ:
                 color[c] = len(used) - 1
         return color
 
-    def _compressed(self, sub, x, lam, rho) -> tuple[torch.Tensor, torch.Tensor]:
+    def _compressed(self, sub, x, lam, rho, clamp: bool = True
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
         """F (B, M) and the column-compressed Jacobian Jc (K, B, M), one row per colour."""
         if self.colors is None:
             key = (_structure_key(sub), tuple(t for t in COST_TERMS
@@ -149,7 +161,7 @@ class _LSQ:
         n = x.shape[1]
         seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
         seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
-        fun = lambda z: self.residual(sub, z, lam, rho)  # noqa: E731
+        fun = lambda z: self.residual(sub, z, lam, rho, clamp)  # noqa: E731
 
         def jvp_one(t):
             return torch.func.jvp(fun, (x,), (t.expand_as(x),))
@@ -162,6 +174,55 @@ class _LSQ:
         # decompress: J[b, m, c] = Jc[colour(c), b, m] where the pattern allows it
         J = Jc[self.colors].permute(1, 2, 0) * self.pattern.to(x.dtype)[None]
         return F, J
+
+    def sparse_jacobian(self, sub, x, lam, rho):
+        """Unclamped F (B, M) and, per variant, J as a coalesced sparse COO (M, n)."""
+        F, Jc = self._compressed(sub, x, lam, rho, clamp=False)
+        r, c = self.nz_rows, self.nz_cols
+        vals = Jc[self.colors[c], :, r]                          # (nnz, B)
+        M, n = self.pattern.shape
+        idx = torch.stack([r, c])
+        return F, [torch.sparse_coo_tensor(idx, vals[:, b], (M, n),
+                                           check_invariants=False).coalesce()
+                   for b in range(x.shape[0])]
+
+    @staticmethod
+    def masked_normal(Js, active, F):
+        """J_A^T J_A (n, n) and J_A^T F_A (n,) of the rows where active (M,) bool."""
+        rows = Js.indices()[0]
+        w = active.to(F.dtype)
+        Ja = torch.sparse_coo_tensor(Js.indices(), Js.values() * w[rows], Js.shape,
+                                     check_invariants=False, is_coalesced=True)
+        Jt = Ja.t().coalesce()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+            return torch.sparse.mm(Jt, Ja).to_dense(), torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
+
+    @staticmethod
+    def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int):
+        """The minimiser of the damped piecewise-quadratic model
+            0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx,
+        A(dx) = always-active rows and the inequality rows with F + J dx > 0, by semismooth
+        Newton sweeps from the current active set (each sweep: one linear solve with the
+        rows active at the previous sweep's step). Unlike the plain Gauss-Newton step, it
+        sees an inequality the step would newly violate (a swing foot pushed below the
+        ground while the landing foot is pulled down, say). JtJ, g: the normal equations of
+        the rows active at dx = 0. Returns dx (n,), or zeros when the matrix is not positive
+        definite.
+        """
+        active = always | (F > 0)
+        dx = torch.zeros_like(g)
+        for k in range(max_sweeps):
+            L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
+            if int(info) != 0:
+                return dx if k else torch.zeros_like(g)
+            dx = -torch.cholesky_solve(g[:, None], L)[:, 0]
+            new = always | (F + torch.sparse.mm(Js, dx[:, None])[:, 0] > 0)
+            if bool((new == active).all()) or k == max_sweeps - 1:
+                break
+            active = new
+            JtJ, g = _LSQ.masked_normal(Js, active, F)
+        return dx
 
     def normal_equations(self, sub, x, lam, rho):
         """F (B, M), J^T J (B, n, n) and J^T F (B, n) at x (B, n), from the sparse J.
@@ -218,7 +279,15 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         with torch.no_grad():
             # per variant, not as one batched matmul: BLAS picks kernels by batch size, and
             # a variant's step must not depend on which others are still running
-            F, JtJ, g = lsq.normal_equations(sub, x[ii], lam_eff()[ii], st.rho[ii])
+            if s.lm_step == "active_set":
+                Fu, Js = lsq.sparse_jacobian(sub, x[ii], lam_eff()[ii], st.rho[ii])
+                always = lsq.always_active(Fu.shape[1])
+                act = always | (Fu > 0)
+                F = Fu * act
+                JtJ, g = map(torch.stack, zip(*[lsq.masked_normal(J, a, f) for J, a, f
+                                                in zip(Js, act, Fu, strict=True)]))
+            else:
+                F, JtJ, g = lsq.normal_equations(sub, x[ii], lam_eff()[ii], st.rho[ii])
             g = g[..., None]
         evals[ii] += 1
         f0 = (F * F).sum(-1)
@@ -234,10 +303,16 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             if not bool(todo.any()):
                 break
             steps = []
-            for Ab, gb in zip(JtJ + torch.diag_embed(m[:, None] * D), g, strict=True):
-                L, info = torch.linalg.cholesky_ex(Ab)
-                steps.append(-torch.cholesky_solve(gb, L)[:, 0] if int(info) == 0
-                             else torch.zeros_like(gb[:, 0]))
+            if s.lm_step == "active_set":
+                for b in range(len(idx)):
+                    steps.append(lsq.active_set_step(Js[b], Fu[b], always, JtJ[b], g[b, :, 0],
+                                                     m[b] * D[b], s.active_set_sweeps)
+                                 if bool(todo[b]) else torch.zeros_like(g[b, :, 0]))
+            else:
+                for Ab, gb in zip(JtJ + torch.diag_embed(m[:, None] * D), g, strict=True):
+                    L, info = torch.linalg.cholesky_ex(Ab)
+                    steps.append(-torch.cholesky_solve(gb, L)[:, 0] if int(info) == 0
+                                 else torch.zeros_like(gb[:, 0]))
             dx = torch.stack(steps)
             # trust region in the (lever-scaled) variables: at most max_step per entry
             big = dx.abs().max(-1, keepdim=True).values

@@ -63,6 +63,10 @@ class SolverSettings:
         penalty's Gauss-Newton Hessian rho J^T J (estimated per variant with `probes` random
         +-1 probes of the active residuals, refreshed at every multiplier / weight update).
     max_step: largest change of any design variable in one Gauss-Newton step (trust region).
+    lm_step: the LM step: "hinge" solves the Gauss-Newton model of the rows violated now;
+        "active_set" minimises the piecewise-quadratic model in which every inequality the
+        step would violate counts too (semismooth Newton, at most active_set_sweeps linear
+        solves per trial step).
     """
 
     method: str = "al"
@@ -88,10 +92,14 @@ class SolverSettings:
     precondition: bool = True
     probes: int = 8
     max_step: float = 0.2
+    lm_step: str = "hinge"
+    active_set_sweeps: int = 6
 
     def __post_init__(self):
         if self.method not in ("al", "penalty"):
             raise ValueError(f"method = {self.method!r}: allowed 'al' or 'penalty'")
+        if self.lm_step not in ("hinge", "active_set"):
+            raise ValueError(f"lm_step = {self.lm_step!r}: allowed 'hinge' or 'active_set'")
         if self.inner not in ("lm", "lbfgs"):
             raise ValueError(f"inner = {self.inner!r}: allowed 'lm' or 'lbfgs'")
         if not all(0.0 <= h < 1.0 for h in self.homotopy):
