@@ -2,11 +2,14 @@
 with Kim et al. 2008, Table 3 and Fig. 11.
 
     python scripts/reproduce_paper.py [--out runs/paper] [--max-evals N] [--inner lm|lbfgs]
+                                      [--alone]
 
 Prints, side by side with the paper: status, cost (paper scale: unit gravity direction
 in Eq. 27), mean trunk tilt, total travel time, every stage duration, iterations,
 evaluations, wall time and each constraint family's max violation at the samples.
-Writes results.npz / summary.json per walk into --out.
+Writes results.npz / summary.json per walk into --out. --alone then solves each walk alone
+from the same initial guess and prints the largest joint-angle difference from the batch
+at the samples (the batch must not change any variant's solve).
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "runs" / "paper"))
     ap.add_argument("--max-evals", type=int, default=None, help="per variant and phase")
     ap.add_argument("--inner", choices=["lm", "lbfgs"], default=None)
+    ap.add_argument("--alone", action="store_true",
+                    help="also solve each walk alone and compare with the batch")
     args = ap.parse_args(argv)
 
     from torchgait.api import solve_variants
@@ -92,6 +97,20 @@ def main(argv=None) -> int:
     for k in rows[0]["dense_audit"]:
         line(f"  {k}", [f"{r['dense_audit'][k]['dense_max']:.2e} {r['dense_audit'][k]['rms']:.1e}"
                         for r in rows])
+    if args.alone:
+        import torch
+
+        print("\neach walk alone, from the same initial guess")
+        with torch.no_grad():
+            q_batch = sol.problem.evaluate(sol.result.x).q
+        for b, v in enumerate(variants):
+            t1 = time.perf_counter()
+            one = solve_variants([v], x0=sol.x0[b:b + 1])
+            with torch.no_grad():
+                dq = (one.problem.evaluate(one.result.x).q[0] - q_batch[b]).abs().max()
+            print(f"  {v.name}: {one.result.status[0]}, {time.perf_counter() - t1:.1f} s, "
+                  f"max |q_alone - q_batch| at the samples = {float(dq):.2e} "
+                  f"(rad or m; issue bound 1e-6)", flush=True)
     costs = [r["cost"] for r in rows]
     print(f"\ncost rises with slope (level < 0.15 < 0.30): {costs[0] < costs[1] < costs[2]}")
     print(f"results in {out}")

@@ -100,6 +100,7 @@ def test_defaults_as_documented():
     d = cfg.discretization
     assert (d.segments_per_stage, d.samples_per_segment, d.tolerances) == (6, 1, {})
     s = cfg.solver
+    assert s.lm_step == "active_set"
     assert (s.method, s.inner, s.kinematic_phase, s.feasibility_phase, s.rho_init, s.rho_growth,
             s.rho_max, s.max_outer, s.max_inner, s.max_iter, s.max_evals, s.history,
             s.warm_start) == ("al", "lm", False, True, 10.0, 4.0, 1e9, 30, 20, 300, 600, 30, None)
@@ -171,6 +172,8 @@ BAD = {
                     ["discretization.tolerances.zmp = 0", "> 0"]),
     "unknown method": ({"solver": {"method": "newton"}},
                        ["solver.method = 'newton'", "must be one of 'al', 'penalty'"]),
+    "unknown lm step": ({"solver": {"lm_step": "dogleg"}},
+                        ["solver.lm_step = 'dogleg'", "must be one of 'hinge', 'active_set'"]),
     "unknown usd": ({"output": {"usd": "usdz"}}, ["output.usd = 'usdz'", "'usda', 'usdc', 'none'"]),
     "unknown stance": ({"plan": {"first_stance": "left"}}, ["plan.first_stance = 'left'", "'L', 'R'"]),
     "bad device": ({"run": {"device": "gpu"}}, ["run.device = 'gpu'", "'cpu', 'cuda' or 'cuda:N'"]),

@@ -13,7 +13,8 @@ dataclass field below. Sections and what they hold:
     gait            d_min [s], y_max [N m], max_total_time [s]
     cost            weights of the cost terms utp, joint_acceleration, total_time
     discretization  segments_per_stage, samples_per_segment, tolerances {family: tol}
-    solver          method (al | penalty), penalty schedule, budgets, warm_start
+    solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
+                    hinge), phases, penalty schedule, budgets, warm_start
     output          rate_hz, usd (usda | usdc | none), plots, gif
     run             dtype, device, batch_size
     dataset         backend (local | ray), ray_address, ray_num_cpus, keep_shards:
@@ -212,7 +213,7 @@ class SolverSection:
 
     method: str = "al"
     inner: str = "lm"
-    lm_step: str = "hinge"
+    lm_step: str = "active_set"
     kinematic_phase: bool = False
     feasibility_phase: bool = True
     homotopy: tuple = ()

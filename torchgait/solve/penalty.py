@@ -92,7 +92,7 @@ class SolverSettings:
     precondition: bool = True
     probes: int = 8
     max_step: float = 0.2
-    lm_step: str = "hinge"
+    lm_step: str = "active_set"
     active_set_sweeps: int = 6
 
     def __post_init__(self):
