@@ -14,6 +14,15 @@ The Jacobian is computed column-compressed: a control point only moves the sampl
 the four spline segments it spans, so columns whose row supports are disjoint share one
 forward-mode tangent (greedy column colouring of the structural pattern, found once per
 problem from a dense Jacobian). This cuts the tangents from n (~1300) to ~200.
+
+The step (SolverSettings.lm_step): "hinge" is the Gauss-Newton step of F as it stands, in
+which an inequality row that is not violated now has a zero row (the clamp) and a step may
+push it past zero unseen; "active_set" minimises the damped model
+    0.5 |[F_u + J_u dx]_A(dx)|^2 + 0.5 dx^T diag(mu D) dx
+of the unclamped rows F_u, A(dx) = cost rows, equalities and the inequality rows that are
+positive at dx, by semismooth Newton sweeps (`_LSQ.active_set_step`). The model is convex
+and C1, the Gauss-Newton model of the merit wherever no row changes sign, and its first sweep
+is the hinge step.
 """
 
 from __future__ import annotations
@@ -175,9 +184,10 @@ class _LSQ:
         J = Jc[self.colors].permute(1, 2, 0) * self.pattern.to(x.dtype)[None]
         return F, J
 
-    def sparse_jacobian(self, sub, x, lam, rho):
-        """Unclamped F (B, M) and, per variant, J as a coalesced sparse COO (M, n)."""
-        F, Jc = self._compressed(sub, x, lam, rho, clamp=False)
+    def sparse_jacobian(self, sub, x, lam, rho, clamp: bool = True):
+        """F (B, M) and, per variant, J (M, n) as a coalesced sparse COO tensor; clamp as in
+        `residual`. J has under 1 % nonzeros."""
+        F, Jc = self._compressed(sub, x, lam, rho, clamp)
         r, c = self.nz_rows, self.nz_cols
         vals = Jc[self.colors[c], :, r]                          # (nnz, B)
         M, n = self.pattern.shape
@@ -188,13 +198,18 @@ class _LSQ:
 
     @staticmethod
     def masked_normal(Js, active, F):
-        """J_A^T J_A (n, n) and J_A^T F_A (n,) of the rows where active (M,) bool."""
+        """J_A^T J_A (n, n) and J_A^T F_A (n,) of the rows where active (M,) bool.
+
+        Formed sparse, one variant at a time: an order of magnitude faster than the dense
+        product, and a variant's normal equations do not depend on its batch.
+        """
         rows = Js.indices()[0]
         w = active.to(F.dtype)
         Ja = torch.sparse_coo_tensor(Js.indices(), Js.values() * w[rows], Js.shape,
                                      check_invariants=False, is_coalesced=True)
         Jt = Ja.t().coalesce()
         with warnings.catch_warnings():
+            # sparse.mm goes through CSR internally, which announces itself as beta
             warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
             return torch.sparse.mm(Jt, Ja).to_dense(), torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
 
@@ -224,28 +239,6 @@ class _LSQ:
             JtJ, g = _LSQ.masked_normal(Js, active, F)
         return dx
 
-    def normal_equations(self, sub, x, lam, rho):
-        """F (B, M), J^T J (B, n, n) and J^T F (B, n) at x (B, n), from the sparse J.
-
-        J has under 1 % nonzeros; its product with itself is formed sparse (COO), one variant
-        at a time, which is an order of magnitude faster than the dense product.
-        """
-        F, Jc = self._compressed(sub, x, lam, rho)
-        r, c = self.nz_rows, self.nz_cols
-        vals = Jc[self.colors[c], :, r]                          # (nnz, B)
-        M, n = self.pattern.shape
-        idx = torch.stack([r, c])
-        JtJ, g = [], []
-        with warnings.catch_warnings():
-            # sparse.mm goes through CSR internally, which announces itself as beta
-            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-            for b in range(x.shape[0]):
-                Js = torch.sparse_coo_tensor(idx, vals[:, b], (M, n),
-                                             check_invariants=False).coalesce()
-                Jt = Js.t().coalesce()
-                JtJ.append(torch.sparse.mm(Jt, Js).to_dense())
-                g.append(torch.sparse.mm(Jt, F[b][:, None])[:, 0])
-        return F, torch.stack(JtJ), torch.stack(g)
 
 def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = None,
                    progress=None) -> SolveResult:
@@ -272,22 +265,26 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     inner = torch.zeros_like(iters)
     log = []
     lam_eff = lambda: st.lam if s.method == "al" else torch.zeros_like(st.lam)  # noqa: E731
+    active_set = s.lm_step == "active_set"
+    sweeps = s.active_set_sweeps if active_set else 1
     while bool(running.any()):
         idx = tuple(int(i) for i in running.nonzero().flatten())
         ii = torch.tensor(idx, device=x0.device)
         sub = merit.sub(idx)
         with torch.no_grad():
-            # per variant, not as one batched matmul: BLAS picks kernels by batch size, and
-            # a variant's step must not depend on which others are still running
-            if s.lm_step == "active_set":
-                Fu, Js = lsq.sparse_jacobian(sub, x[ii], lam_eff()[ii], st.rho[ii])
-                always = lsq.always_active(Fu.shape[1])
-                act = always | (Fu > 0)
-                F = Fu * act
-                JtJ, g = map(torch.stack, zip(*[lsq.masked_normal(J, a, f) for J, a, f
-                                                in zip(Js, act, Fu, strict=True)]))
-            else:
-                F, JtJ, g = lsq.normal_equations(sub, x[ii], lam_eff()[ii], st.rho[ii])
+            # the active-set model linearises every inequality (unclamped rows), the plain
+            # one only the rows violated now (clamped rows, all of them in the model); the
+            # normal equations per variant, not as one batched matmul: BLAS picks kernels by
+            # batch size, and a variant's step must not depend on which others are running
+            Fu, Js = lsq.sparse_jacobian(sub, x[ii], lam_eff()[ii], st.rho[ii],
+                                         clamp=not active_set)
+            always = (lsq.always_active(Fu.shape[1]) if active_set
+                      else torch.ones(Fu.shape[1], dtype=torch.bool, device=x0.device))
+            act = always | (Fu > 0)
+            F = Fu * act
+            normal = [lsq.masked_normal(J, a, f) for J, a, f in zip(Js, act, Fu, strict=True)]
+            JtJ = torch.stack([a for a, _ in normal])
+            g = torch.stack([b for _, b in normal])
             g = g[..., None]
         evals[ii] += 1
         f0 = (F * F).sum(-1)
@@ -302,17 +299,10 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             todo = ~accepted
             if not bool(todo.any()):
                 break
-            steps = []
-            if s.lm_step == "active_set":
-                for b in range(len(idx)):
-                    steps.append(lsq.active_set_step(Js[b], Fu[b], always, JtJ[b], g[b, :, 0],
-                                                     m[b] * D[b], s.active_set_sweeps)
-                                 if bool(todo[b]) else torch.zeros_like(g[b, :, 0]))
-            else:
-                for Ab, gb in zip(JtJ + torch.diag_embed(m[:, None] * D), g, strict=True):
-                    L, info = torch.linalg.cholesky_ex(Ab)
-                    steps.append(-torch.cholesky_solve(gb, L)[:, 0] if int(info) == 0
-                                 else torch.zeros_like(gb[:, 0]))
+            # one sweep of the active-set iteration is the plain Gauss-Newton step
+            steps = [lsq.active_set_step(Js[b], Fu[b], always, JtJ[b], g[b, :, 0], m[b] * D[b],
+                                         sweeps) if bool(todo[b]) else torch.zeros_like(g[b, :, 0])
+                     for b in range(len(idx))]
             dx = torch.stack(steps)
             # trust region in the (lever-scaled) variables: at most max_step per entry
             big = dx.abs().max(-1, keepdim=True).values
