@@ -221,9 +221,11 @@ class _LSQ:
         Newton sweeps from the current active set (each sweep: one linear solve with the
         rows active at the previous sweep's step). Unlike the plain Gauss-Newton step, it
         sees an inequality the step would newly violate (a swing foot pushed below the
-        ground while the landing foot is pulled down, say). JtJ, g: the normal equations of
-        the rows active at dx = 0. Returns dx (n,), or zeros when the matrix is not positive
-        definite.
+        ground while the landing foot is pulled down, say).
+
+        Js: (M, n) sparse J of the unclamped rows; F: (M,) unclamped rows; always: (M,) bool;
+        JtJ (n, n), g (n,): the normal equations of the rows active at dx = 0; damp: (n,).
+        Returns dx (n,), or zeros when the matrix is not positive definite.
         """
         active = always | (F > 0)
         dx = torch.zeros_like(g)
