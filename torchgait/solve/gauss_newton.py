@@ -234,8 +234,10 @@ class _LSQ:
             if int(info) != 0:
                 return dx if k else torch.zeros_like(g)
             dx = -torch.cholesky_solve(g[:, None], L)[:, 0]
+            if k == max_sweeps - 1:         # the plain step (one sweep) stops here
+                break
             new = always | (F + torch.sparse.mm(Js, dx[:, None])[:, 0] > 0)
-            if bool((new == active).all()) or k == max_sweeps - 1:
+            if bool((new == active).all()):
                 break
             active = new
             JtJ, g = _LSQ.masked_normal(Js, active, F)
