@@ -89,3 +89,19 @@ def test_ipopt_runs_on_a_tiny_problem():
     assert r.solver == "ipopt" and r.points > 0 and r.jacobians > 0
     assert r.converged == model.converged(r.x)[0]
     assert r.converged  # a few kinematic equalities and bounds: IPOPT meets them
+
+
+def test_coloring_is_the_greedy_one_on_random_patterns():
+    # columns of one colour never share a row, and each column takes the smallest colour
+    # that no earlier neighbour holds (so the colouring is reproducible)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(10):
+        M, n = (int(v) for v in torch.randint(1, 40, (2,), generator=g))
+        pat = torch.rand(M, n, generator=g) < 0.15
+        c = greedy_coloring(pat)
+        for k in range(int(c.max()) + 1):
+            assert int(pat[:, c == k].sum(1).max()) <= 1
+        for j in range(n):
+            nb = (pat[pat[:, j]].any(0)) & (torch.arange(n) < j)
+            taken = set(c[nb].tolist())
+            assert int(c[j]) == min(set(range(n + 1)) - taken)

@@ -204,3 +204,20 @@ def test_active_set_step_minimises_the_piecewise_quadratic_model(seed):
     assert val <= val_gn + 1e-12
     r_gn = F + J @ dx_gn
     assert bool(((r_gn > 0) & ~active0).any())      # the case the step is for
+
+
+def test_weighted_normal_adds_and_removes_rows():
+    # the active-set sweeps update J_A^T J_A by the rows that change; the result must equal
+    # the normal equations formed from scratch on the new set
+    g = torch.Generator().manual_seed(3)
+    M, n = 50, 9
+    J = torch.randn(M, n, generator=g, dtype=torch.float64)
+    J = J * (torch.rand(M, n, generator=g, dtype=torch.float64) < 0.4)
+    F = torch.randn(M, generator=g, dtype=torch.float64)
+    Js = J.to_sparse().coalesce()
+    a = torch.rand(M, generator=g) < 0.5
+    b = torch.rand(M, generator=g) < 0.5
+    JtJ, gr = _LSQ.masked_normal(Js, a, F)
+    dJ, dg = _LSQ.weighted_normal(Js, b.double() - a.double(), F)
+    torch.testing.assert_close(JtJ + dJ, J[b].T @ J[b])
+    torch.testing.assert_close(gr + dg, J[b].T @ F[b])

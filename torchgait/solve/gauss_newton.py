@@ -34,6 +34,7 @@ from dataclasses import replace
 import torch
 
 from ..gait.problem import COST_TERMS
+from .coloring import greedy_coloring
 from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
 
 # structure key -> (pattern of every cost term and constraint row, cost rows per term, n cost
@@ -138,23 +139,6 @@ class _LSQ:
         active = [rows[t] for t in COST_TERMS if sub.settings.cost_weights.get(t, 0)]
         return torch.cat([pat[r] for r in active] + [pat[n_cost:]], 0)
 
-    def _color(self, pattern: torch.Tensor):
-        """Greedy colouring: columns of one colour have disjoint row supports."""
-        M, n = pattern.shape
-        used = []          # per colour: (M,) bool rows taken
-        color = torch.empty(n, dtype=torch.long)
-        for c in range(n):
-            col = pattern[:, c]
-            for k, rows in enumerate(used):
-                if not bool((rows & col).any()):
-                    used[k] = rows | col
-                    color[c] = k
-                    break
-            else:
-                used.append(col.clone())
-                color[c] = len(used) - 1
-        return color
-
     def _compressed(self, sub, x, lam, rho, clamp: bool = True
                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """F (B, M) and the column-compressed Jacobian Jc (K, B, M), one row per colour."""
@@ -163,7 +147,7 @@ class _LSQ:
                                               if sub.settings.cost_weights.get(t, 0)))
             if key not in _COLORINGS:
                 pat = self._pattern(sub, x, lam, rho)
-                _COLORINGS[key] = (pat, self._color(pat.cpu()).to(x.device))
+                _COLORINGS[key] = (pat, greedy_coloring(pat))
             self.pattern, self.colors = _COLORINGS[key]
             self.n_colors = int(self.colors.max()) + 1
             self.nz_rows, self.nz_cols = self.pattern.nonzero(as_tuple=True)
@@ -203,15 +187,26 @@ class _LSQ:
         Formed sparse, one variant at a time: an order of magnitude faster than the dense
         product, and a variant's normal equations do not depend on its batch.
         """
+        return _LSQ.weighted_normal(Js, active.to(F.dtype), F)
+
+    @staticmethod
+    def weighted_normal(Js, w, F):
+        """sum_m w_m J_m^T J_m (n, n) and sum_m w_m F_m J_m^T (n,) over the rows m with
+        w_m != 0; w (M,) is a 0/1 mask, or +1 / -1 to add and remove rows of a sum formed
+        before (only the rows named are touched, so a small change costs little)."""
         rows = Js.indices()[0]
-        w = active.to(F.dtype)
-        Ja = torch.sparse_coo_tensor(Js.indices(), Js.values() * w[rows], Js.shape,
-                                     check_invariants=False, is_coalesced=True)
-        Jt = Ja.t().coalesce()
+        keep = w[rows] != 0
+        idx = Js.indices()[:, keep]
+        vals = Js.values()[keep]
+        Jd = torch.sparse_coo_tensor(idx, vals, Js.shape, check_invariants=False,
+                                     is_coalesced=True)
+        Jw = torch.sparse_coo_tensor(idx, vals * w[idx[0]], Js.shape, check_invariants=False,
+                                     is_coalesced=True)
+        Jt = Jd.t().coalesce()
         with warnings.catch_warnings():
             # sparse.mm goes through CSR internally, which announces itself as beta
             warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-            return torch.sparse.mm(Jt, Ja).to_dense(), torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
+            return torch.sparse.mm(Jt, Jw).to_dense(), torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
 
     @staticmethod
     def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int):
@@ -239,8 +234,10 @@ class _LSQ:
             new = always | (F + torch.sparse.mm(Js, dx[:, None])[:, 0] > 0)
             if bool((new == active).all()):
                 break
+            # the rows that enter or leave, added to / taken from the last normal equations
+            dJtJ, dg = _LSQ.weighted_normal(Js, new.to(F.dtype) - active.to(F.dtype), F)
+            JtJ, g = JtJ + dJtJ, g + dg
             active = new
-            JtJ, g = _LSQ.masked_normal(Js, active, F)
         return dx
 
 

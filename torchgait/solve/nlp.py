@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from ..gait import constraints as C
+from .coloring import greedy_coloring
 
 # structural patterns, keyed by what fixes them (see _pattern_key)
 _PATTERNS: dict = {}
@@ -40,24 +41,6 @@ def _pattern_key(problem) -> tuple:
     return (problem.n_var, problem.N, problem.G, tuple(s.families), s.segments_per_stage,
             s.samples_per_segment, s.static_ends, tuple(problem.plan.stages),
             problem.skel.dtype, str(problem.skel.device))
-
-
-def greedy_coloring(pattern: torch.Tensor) -> torch.Tensor:
-    """(M, n) bool structural pattern -> (n,) long colour per column; columns of one colour
-    have disjoint row supports (greedy, in column order)."""
-    M, n = pattern.shape
-    taken = torch.zeros(0, M, dtype=torch.bool)
-    color = torch.empty(n, dtype=torch.long)
-    for c in range(n):
-        col = pattern[:, c]
-        free = ~(taken & col).any(-1) if taken.shape[0] else torch.zeros(0, dtype=torch.bool)
-        k = int(free.nonzero()[0]) if bool(free.any()) else taken.shape[0]
-        if k == taken.shape[0]:
-            taken = torch.cat([taken, col[None]])
-        else:
-            taken[k] |= col
-        color[c] = k
-    return color
 
 
 @dataclass
