@@ -52,6 +52,16 @@ def _structure_key(P) -> tuple:
             P.n_var, str(sk.dtype), str(sk.device))
 
 
+def _dense_jacobian(f, x: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+    """(M, n) Jacobian of f: (n,) -> (M,) at x, forward mode, `chunk` tangents per vmapped
+    jvp (torch.func; about 1.4x faster here than torch.autograd.functional.jacobian's
+    vectorised forward mode, and the chunks bound the memory)."""
+    n = x.shape[0]
+    eye = torch.eye(n, dtype=x.dtype, device=x.device)
+    jvp = lambda v: torch.func.jvp(f, (x,), (v,))[1]  # noqa: E731
+    return torch.cat([torch.func.vmap(jvp)(eye[i:i + chunk]) for i in range(0, n, chunk)]).t()
+
+
 class _LSQ:
     """The least-squares residual vector F(x) (B, M) of the AL merit, and its Jacobian."""
 
@@ -126,8 +136,7 @@ class _LSQ:
             pat_problem = type(one)(one.skel, one.plan, one.gravity + tilt, one.x_init,
                                     one.x_final, one.mu, one.d_min, one.y_max, every_cost)
             f = lambda z: self.residual(pat_problem, z[None], big, rho[:1])[0]  # noqa: E731
-            J = torch.autograd.functional.jacobian(f, xp[0], vectorize=True,
-                                                   strategy="forward-mode")
+            J = _dense_jacobian(f, xp[0])
             N, D = one.N, one.D
             widths = {"utp": 3 * N, "joint_acceleration": D * N, "total_time": 1}
             rows, start = {}, 0
