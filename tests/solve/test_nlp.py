@@ -91,6 +91,30 @@ def test_ipopt_runs_on_a_tiny_problem():
     assert r.converged  # a few kinematic equalities and bounds: IPOPT meets them
 
 
+
+@pytest.mark.skipif(peer_available("ipopt") is not None,
+                    reason=f"cyipopt not installed ({peer_available('ipopt')}); "
+                           "pip install '.[bench]' after apt-get install coinor-libipopt-dev")
+def test_ipopt_takes_redundant_contact_equalities_as_a_band():
+    # the contact rows of a rigid foot are redundant and outnumber the variables: as strict
+    # equalities IPOPT refuses the problem, as the tolerance band it iterates
+    skel = load_skeleton()
+    P = GaitProblem(skel, make_plan(walk_stages(1)), slope_gravity([0.0]), [-0.5, 0, 0],
+                    [-0.5, 0, 0], 0.45, 0.1, 0.01,
+                    ProblemSettings(segments_per_stage=2, samples_per_segment=2,
+                                    families=("toe_target", "contact_height", "contact_slip",
+                                              "contact_drift", "duration")))
+    model = GaitNLP(P)
+    assert int(model.eq.sum()) > model.n
+    x0 = initial_guess(P)[0].numpy()
+    strict = solve_ipopt(model, x0, max_iter=5, max_time=60, equality_band=0.0)
+    assert "degrees of freedom" in strict.message.lower()
+    band = solve_ipopt(model, x0, max_iter=5, max_time=60)
+    assert "degrees of freedom" not in band.message.lower()
+    assert band.iterations > 0
+    with pytest.raises(ValueError, match="equality_band"):
+        solve_ipopt(model, x0, equality_band=1.0)
+
 def test_coloring_is_the_greedy_one_on_random_patterns():
     # columns of one colour never share a row, and each column takes the smallest colour
     # that no earlier neighbour holds (so the colouring is reproducible)

@@ -245,20 +245,30 @@ def ipopt_available() -> str | None:
 
 
 def solve_ipopt(nlp: GaitNLP, x0, max_iter: int = 3000, max_time: float = 600.0,
-                tol: float = 1e-4, print_level: int = 0) -> PeerResult:
+                tol: float = 1e-4, print_level: int = 0,
+                equality_band: float = 0.5) -> PeerResult:
     """IPOPT (cyipopt) from x0: exact gradient and sparse constraint Jacobian, limited-memory
-    (L-BFGS) Hessian of the Lagrangian, c_E = 0 and c_I <= 0 as bounds cl <= c <= cu, IPOPT's
-    constr_viol_tol = 1 (one tolerance, in the normalised units).
+    (L-BFGS) Hessian of the Lagrangian, constraints as bounds cl <= c <= cu.
 
-    Stops at IPOPT's own convergence (tol on the scaled KKT error, constraint violation
-    <= 1 in tolerance units), max_iter or max_time wall seconds; `converged` is torchgait's
-    check on the final x either way.
+    equality_band (in tolerance units, 0 <= band < 1): the equalities enter as
+    -band <= c_E <= band, the inequalities as c_I <= 0, and IPOPT's constr_viol_tol is
+    1 - band, so that IPOPT's own convergence implies torchgait's test (|c_E| <= 1,
+    c_I <= 1). The band is the default because the gait's equalities are redundant (the six
+    contact points of one rigid foot, held by height, velocity and drift rows): as strict
+    equalities (band 0, constr_viol_tol 1) they outnumber the variables and IPOPT stops at
+    once with "too few degrees of freedom"; as ranges they are inequalities to IPOPT.
+
+    Stops at IPOPT's own convergence (tol on the scaled KKT error), max_iter or max_time
+    wall seconds; `converged` is torchgait's check on the final x either way.
     """
     import cyipopt
 
+    if not 0.0 <= equality_band < 1.0:
+        raise ValueError(f"equality_band = {equality_band!r}; allowed: 0 <= band < 1 "
+                         "(tolerance units)")
     m = nlp.m
-    cl = np.where(nlp.eq, 0.0, -1e20)
-    cu = np.zeros(m)
+    cl = np.where(nlp.eq, -equality_band, -1e20)
+    cu = np.where(nlp.eq, equality_band, 0.0)
     state = {"it": 0, "t0": time.perf_counter(), "x": np.asarray(x0, dtype=float).copy()}
 
     class _Fn:
@@ -279,7 +289,8 @@ def solve_ipopt(nlp: GaitNLP, x0, max_iter: int = 3000, max_time: float = 600.0,
     prob = cyipopt.Problem(n=nlp.n, m=m, problem_obj=_Fn(), lb=np.full(nlp.n, -1e20),
                            ub=np.full(nlp.n, 1e20), cl=cl, cu=cu)
     for k, v in (("hessian_approximation", "limited-memory"), ("max_iter", int(max_iter)),
-                 ("tol", float(tol)), ("constr_viol_tol", 1.0), ("acceptable_iter", 0),
+                 ("tol", float(tol)), ("constr_viol_tol", 1.0 - equality_band),
+                 ("acceptable_iter", 0),
                  ("print_level", int(print_level)), ("sb", "yes"),
                  ("max_cpu_time", float(max_time) * 2)):
         prob.add_option(k, v)
