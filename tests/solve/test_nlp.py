@@ -24,6 +24,11 @@ def nlp():
     return GaitNLP(P, b=0), x0 + 1e-3 * gen.standard_normal(x0.shape)
 
 
+needs_ipopt = pytest.mark.skipif(
+    peer_available("ipopt") is not None,
+    reason=f"cyipopt not installed ({peer_available('ipopt')}); "
+           "pip install '.[bench]' after apt-get install coinor-libipopt-dev")
+
 def test_coloring_gives_disjoint_columns():
     pat = torch.tensor([[1, 1, 0, 0], [0, 1, 1, 0], [0, 0, 0, 1]], dtype=torch.bool)
     c = greedy_coloring(pat)
@@ -74,9 +79,7 @@ def test_slsqp_runs_and_is_judged_by_torchgait(nlp):
     assert r.converged == model.converged(r.x)[0]
 
 
-@pytest.mark.skipif(peer_available("ipopt") is not None,
-                    reason=f"cyipopt not installed ({peer_available('ipopt')}); "
-                           "pip install '.[bench]' after apt-get install coinor-libipopt-dev")
+@needs_ipopt
 def test_ipopt_runs_on_a_tiny_problem():
     # one step with one segment per stage has fewer equalities than variables
     skel = load_skeleton()
@@ -92,9 +95,7 @@ def test_ipopt_runs_on_a_tiny_problem():
 
 
 
-@pytest.mark.skipif(peer_available("ipopt") is not None,
-                    reason=f"cyipopt not installed ({peer_available('ipopt')}); "
-                           "pip install '.[bench]' after apt-get install coinor-libipopt-dev")
+@needs_ipopt
 def test_ipopt_takes_redundant_contact_equalities_as_a_band():
     # the contact rows of a rigid foot are redundant and outnumber the variables: as strict
     # equalities IPOPT refuses the problem, as the tolerance band it iterates
