@@ -2,14 +2,17 @@
 with Kim et al. 2008, Table 3 and Fig. 11.
 
     python scripts/reproduce_paper.py [--out runs/paper] [--max-evals N] [--inner lm|lbfgs]
-                                      [--alone]
+                                      [--alone] [--samples-per-segment K]
 
 Prints, side by side with the paper: status, cost (paper scale: unit gravity direction
 in Eq. 27), mean trunk tilt, total travel time, every stage duration, iterations,
 evaluations, wall time and each constraint family's max violation at the samples.
 Writes results.npz / summary.json per walk into --out. --alone then solves each walk alone
 from the same initial guess and prints the largest joint-angle difference from the batch
-at the samples (the batch must not change any variant's solve).
+at the samples (the batch must not change any variant's solve). --samples-per-segment
+overrides the configs' discretization.samples_per_segment (1: six samples per stage, as
+the paper; 2 holds the constraints much closer between the samples, at about ten times
+the solve time).
 """
 
 from __future__ import annotations
@@ -36,7 +39,11 @@ def main(argv=None) -> int:
     ap.add_argument("--inner", choices=["lm", "lbfgs"], default=None)
     ap.add_argument("--alone", action="store_true",
                     help="also solve each walk alone and compare with the batch")
+    ap.add_argument("--samples-per-segment", type=int, default=None,
+                    help="override discretization.samples_per_segment of the three configs")
     args = ap.parse_args(argv)
+    if args.samples_per_segment is not None and args.samples_per_segment < 1:
+        ap.error(f"--samples-per-segment {args.samples_per_segment}: allowed is an integer >= 1")
 
     from torchgait.api import solve_variants
     from torchgait.cli import write_variant
@@ -52,6 +59,9 @@ def main(argv=None) -> int:
             over["inner"] = args.inner
         if over:
             cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, **over))
+        if args.samples_per_segment is not None:
+            cfg = dataclasses.replace(cfg, discretization=dataclasses.replace(
+                cfg.discretization, samples_per_segment=args.samples_per_segment))
         variants += expand_variants(cfg)
     t0 = time.perf_counter()
     last = [0.0]
