@@ -101,6 +101,7 @@ def test_defaults_as_documented():
     assert (d.segments_per_stage, d.samples_per_segment, d.tolerances) == (6, 1, {})
     s = cfg.solver
     assert s.lm_step == "active_set"
+    assert s.cost_scale == 1e-3
     assert (s.method, s.inner, s.kinematic_phase, s.feasibility_phase, s.rho_init, s.rho_growth,
             s.rho_max, s.max_outer, s.max_inner, s.max_iter, s.max_evals, s.history,
             s.warm_start) == ("al", "lm", False, True, 10.0, 4.0, 1e9, 30, 20, 300, 600, 30, None)
@@ -276,6 +277,16 @@ def test_yaml_exponent_without_dot_is_a_float(tmp_path):
         load_config(_write(tmp_path, "solver: {rho_max: '1e8'}\n"))
 
 
+def test_cost_scale_reaches_the_solver_and_must_be_positive(tmp_path):
+    from torchgait.api import solver_settings
+
+    cfg = load_config(_write(tmp_path, "solver: {cost_scale: 1e-6}\n"))
+    assert cfg.solver.cost_scale == 1e-6 and solver_settings(cfg).cost_scale == 1e-6
+    for bad in ("0", "-1", "'small'"):
+        with pytest.raises(ConfigError, match=r"solver.cost_scale = .*must be a number > 0"):
+            load_config(_write(tmp_path, f"solver: {{cost_scale: {bad}}}\n"))
+
+
 # --------------------------------------------------------------------------- paths
 
 def test_model_file_resolution(tmp_path):
@@ -398,7 +409,8 @@ def test_names_match_the_torch_side():
     shared = {f.name for f in dataclasses.fields(C.SolverSection)} & {
         f.name for f in dataclasses.fields(SolverSettings)}
     assert shared >= {"method", "rho_init", "rho_growth", "rho_max", "max_outer", "history",
-                      "polish_phase", "polish_cost_rtol", "feasibility_phase", "homotopy"}
+                      "polish_phase", "polish_cost_rtol", "feasibility_phase", "homotopy",
+                      "cost_scale"}
     for k in shared:
         assert getattr(C.SolverSection(), k) == getattr(ss, k), k
 

@@ -54,7 +54,8 @@ def solver_settings(cfg: RunConfig) -> SolverSettings:
                           feasibility_phase=s.feasibility_phase, homotopy=tuple(s.homotopy),
                           polish_phase=s.polish_phase, polish_cost_rtol=s.polish_cost_rtol,
                           rho_init=s.rho_init, rho_growth=s.rho_growth,
-                          rho_max=s.rho_max, max_outer=s.max_outer, max_inner=s.max_inner,
+                          rho_max=s.rho_max, cost_scale=s.cost_scale,
+                          max_outer=s.max_outer, max_inner=s.max_inner,
                           max_iter=s.max_iter, max_evals=s.max_evals, history=s.history)
 
 

@@ -14,7 +14,7 @@ dataclass field below. Sections and what they hold:
     cost            weights of the cost terms utp, joint_acceleration, total_time
     discretization  segments_per_stage, samples_per_segment, tolerances {family: tol}
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
-                    hinge), phases, penalty schedule, budgets, warm_start
+                    hinge), phases, penalty schedule, cost_scale, budgets, warm_start
     output          rate_hz, usd (usda | usdc | none), plots, gif
     run             dtype, device, batch_size
     dataset         backend (local | ray), ray_address, ray_num_cpus, keep_shards:
@@ -222,6 +222,7 @@ class SolverSection:
     rho_init: float = 10.0
     rho_growth: float = 4.0
     rho_max: float = 1.0e9
+    cost_scale: float = 1.0e-3
     max_outer: int = 30
     max_inner: int = 20
     max_iter: int = 300
@@ -557,6 +558,7 @@ _SCHEMA: dict[str, Any] = {
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),
         "rho_max": _POSITIVE,
+        "cost_scale": _POSITIVE,
         "max_outer": _int(1),
         "max_inner": _int(1),
         "max_iter": _int(1),
