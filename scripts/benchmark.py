@@ -152,6 +152,8 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter):
                 evaluations_median=_med(res.evaluations), evaluations_max=int(res.evaluations.max()),
                 worst_violation_median=statistics.median(worst), worst_violation_max=max(worst),
                 converged=sum(w <= 1.0 for w in worst), status=list(res.status),
+                cost_median=_med(res.cost), costs=res.cost.tolist(),
+                variants=[v.name for v in variants],
                 peak_mib=mem.peak_mib, settings=dict(inner=s.inner, max_evals=s.max_evals,
                                                      max_iter=s.max_iter))
 
@@ -240,6 +242,9 @@ def _median_row(runs: list[dict]) -> dict:
     row = {k: statistics.median(r[k] for r in runs) for k in keys}
     row["converged"] = min(r["converged"] for r in runs)  # the worst repeat: honest
     row["status"] = runs[0]["status"]
+    for k in ("costs", "variants"):
+        if k in runs[0]:
+            row[k] = runs[0][k]
     row["settings"] = runs[0]["settings"]
     row["repeats"] = len(runs)
     row["wall_s_all"] = [r["wall_s"] for r in runs]
@@ -260,23 +265,26 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
          f"Command: `{info['command']}` ({info['total_s'] / 60:.1f} min in all).", "",
          f"torchgait: `{info['solver']}`, budget per variant and phase "
          f"max_evals = {info['max_evals']}, max_iter = {info['max_iter']} "
-         "(the kinematic phase and the full problem each get it). Times are wall seconds "
+         "(each phase the settings run gets it). Times are wall seconds "
          f"from building the problem to the solution, medians over the repeats (`rep.`); "
          "`conv.` counts variants whose every constraint family meets its tolerance at the "
          "samples (torchgait's check, worst repeat); `worst viol.` is the median over the "
          "variants of the worst family's max violation divided by its tolerance (<= 1 is "
-         "feasible); peak memory is the process's resident-set growth during the solve.", "",
+         "feasible); `cost` is the median weighted cost (the paper's UTP scale); peak memory "
+         "is the process's resident-set growth during the solve.", "",
          "## torchgait, batched", "",
          "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
-         "evaluations (median / max) | worst viol. (median / max) | conv. | peak MiB | rep. |",
-         "|---|---|---|---|---|---|---|---|---|---|---|"]
+         "evaluations (median / max) | worst viol. (median / max) | conv. | cost | peak MiB "
+         "| rep. |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(f"| {r['problem']} | {r['dtype']} | {r['B']} | {_fmt(r['wall_s'], '.1f')} | "
                  f"{_fmt(r['per_gait_s'], '.2f')} | {r['iterations_median']:.0f} / "
                  f"{r['iterations_max']:.0f} | {r['evaluations_median']:.0f} / "
                  f"{r['evaluations_max']:.0f} | {_fmt(r['worst_violation_median'])} / "
                  f"{_fmt(r['worst_violation_max'])} | {r['converged']}/{r['B']} | "
-                 f"{_fmt(r['peak_mib'], '.0f')} | {r['repeats']} |")
+                 f"{_fmt(r.get('cost_median'))} | {_fmt(r['peak_mib'], '.0f')} | "
+                 f"{r['repeats']} |")
     L += ["", "## Peers, sequential, float64, CPU", ""]
     for name, p in peers.items():
         if "missing" in p:
@@ -291,15 +299,18 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
               "for B gaits is extrapolated as B x that, since a peer solves one gait after "
               "another.", "",
               "| peer | variants run | per gait (s) | iterations (mean) | f+grad / Jacobian "
-              "evals (mean) | worst viol. (median) | conv. | stop reason (first) |",
-              "|---|---|---|---|---|---|---|---|"]
+              "evals (mean) | worst viol. (median) | conv. | cost (median) | stop reason "
+              "(first) |",
+              "|---|---|---|---|---|---|---|---|---|"]
         for name, p in ran.items():
             rs = p["runs"]
             mean = lambda k: statistics.fmean(r[k] for r in rs)  # noqa: E731,B023
             L.append(f"| {name} | {len(rs)} | {mean('wall_s'):.1f} | {mean('iterations'):.0f} | "
                      f"{mean('points'):.0f} / {mean('jacobians'):.0f} | "
                      f"{_fmt(statistics.median(r['worst_violation'] for r in rs))} | "
-                     f"{sum(r['converged'] for r in rs)}/{len(rs)} | {rs[0]['message'][:70]} |")
+                     f"{sum(r['converged'] for r in rs)}/{len(rs)} | "
+                     f"{_fmt(statistics.median(r['cost'] for r in rs))} | "
+                     f"{rs[0]['message'][:70]} |")
         L += ["", "### torchgait / peer, per-gait time (< 1: torchgait is faster)", "",
               "| problem | dtype | B | torchgait per gait (s) | conv. | " +
               " | ".join(f"{k} per gait (s, extrapolated) | ratio torchgait/{k}" for k in ran) +
@@ -312,7 +323,10 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
             L.append(f"| {r['problem']} | {r['dtype']} | {r['B']} | {r['per_gait_s']:.2f} | "
                      f"{r['converged']}/{r['B']} | " + " | ".join(cells) + " |")
         L += ["", "The ratio compares time per gait under each solver's budget, not time to "
-              "a converged gait, unless both converged counts are full."]
+              "a converged gait, unless both converged counts are full. The variants are the "
+              f"same only in the B = {info['peer_B']} row, and only when the peers ran all "
+              f"{info['peer_B']} of them: a B row solves the B-point grid of slopes x "
+              "statures (B = 1: its midpoint), the peers the first variants of the largest."]
     if thr:
         L += ["", "## Building blocks", "",
               "| dtype | B | merit + grad (ms) | per gait (ms) | coloured Jacobian (s) | "

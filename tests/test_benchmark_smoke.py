@@ -28,12 +28,16 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     data = json.loads(out.with_suffix(".json").read_text())
     assert [(r["problem"], r["B"]) for r in data["rows"]] == [("sweep", 1), ("sweep", 2)]
     assert all(r["wall_s"] > 0 and 0 <= r["converged"] <= r["B"] for r in data["rows"])
+    # each row names its variants and their costs (the peers' rows carry theirs)
+    assert [len(r["variants"]) for r in data["rows"]] == [1, 2]
+    assert all(len(r["costs"]) == r["B"] and r["cost_median"] >= 0 for r in data["rows"])
     assert "missing" in data["peers"]["nosuchpeer"]
     assert len(data["peers"]["slsqp"]["runs"]) == 1
     text = out.read_text()
     assert "| sweep | float64 | 2 |" in text
     assert "nosuchpeer**: not run" in text
     assert "ratio torchgait/slsqp" in text
+    assert "| conv. | cost | peak MiB |" in text and "| cost (median) |" in text
     assert data["info"]["threads"] == 1
 
 
