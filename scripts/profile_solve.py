@@ -1,6 +1,7 @@
 """Where the time of one torchgait evaluation and one solver iteration goes.
 
     python scripts/profile_solve.py [--batch 1] [--evals 5] [--threads 1] [--compile]
+    python scripts/profile_solve.py --solve configs/level.yaml [--threads 2]
 
 On the paper's level walk (configs/level.yaml; --batch B tiles it into B variants):
   1. torch.profiler on --evals merit + gradient evaluations (one L-BFGS iteration's work)
@@ -12,6 +13,11 @@ On the paper's level walk (configs/level.yaml; --batch B tiles it into B variant
   3. float32 against float64: time and the relative difference of merit and gradient;
   4. with --compile, torch.compile of the merit (compile time, steady-state speed-up).
 Prints a summary and writes it as JSON (--out).
+
+With --solve CONFIG, instead: one whole solve of CONFIG's variants (the default phases
+and the LM solver, as `torchgait solve` runs it), its wall time split by timers around the
+pieces of solve/gauss_newton.py (the Jacobian, the normal equations, the active-set steps
+and their Cholesky factorisations, the trial residuals), with call counts.
 """
 
 from __future__ import annotations
@@ -210,6 +216,61 @@ def try_compile(B):
         return dict(eager_s=t_eager, error=f"{type(e).__name__}: {str(e)[:500]}")
 
 
+def time_solve(config: str) -> dict:
+    """Wall time of one solve of `config`, split among the LM solver's pieces (s, calls)."""
+    import collections
+    import importlib
+
+    from torchgait.api import solve
+    from torchgait.config import load_config
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")  # torchgait.solve is a function
+    secs, calls = collections.defaultdict(float), collections.Counter()
+    inside = []  # the pieces running now: a trial residual is one called outside the Jacobian
+
+    def timed(fn, label):
+        @functools.wraps(fn)
+        def wrapped(*a, **k):
+            if label == "trial residuals" and inside:
+                return fn(*a, **k)
+            inside.append(label)
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                secs[label] += time.perf_counter() - t0
+                calls[label] += 1
+                inside.pop()
+        return wrapped
+
+    pieces = [(gn._LSQ, "sparse_jacobian", "jacobian (pattern included)", False),
+              (gn._LSQ, "_pattern", "  of it: structural pattern", False),
+              (gn._LSQ, "masked_normal", "normal equations", True),
+              (gn._LSQ, "active_set_step", "active-set steps", True),
+              (torch.linalg, "cholesky_ex", "  of it: cholesky", False),
+              (gn._LSQ, "residual", "trial residuals", False)]
+    saved = [(obj, name, obj.__dict__[name]) for obj, name, _, _ in pieces]
+    try:
+        for obj, name, label, static in pieces:
+            fn = timed(getattr(obj, name), label)
+            setattr(obj, name, staticmethod(fn) if static else fn)
+        t0 = time.perf_counter()
+        sol = solve(load_config(config))
+        wall = time.perf_counter() - t0
+    finally:
+        for obj, name, orig in saved:
+            setattr(obj, name, orig)
+    R = sol.result
+    out = dict(config=config, wall_s=wall, status=list(R.status),
+               iterations=R.iterations.tolist(), evaluations=R.evaluations.tolist(),
+               pieces={k: dict(s=secs[k], calls=calls[k]) for k in secs})
+    print(f"{config}: {wall:.1f} s, status {out['status']}, iterations {out['iterations']}, "
+          f"evaluations {out['evaluations']}")
+    for k, v in out["pieces"].items():
+        print(f"  {k:32s} {v['s']:8.2f} s {100 * v['s'] / wall:5.1f} %  {v['calls']:6d} calls")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=1)
@@ -218,8 +279,16 @@ def main(argv=None) -> int:
     ap.add_argument("--compile", action="store_true")
     ap.add_argument("--table", action="store_true", help="print the profiler's operator table")
     ap.add_argument("--out", default="profile.json")
+    ap.add_argument("--solve", metavar="CONFIG",
+                    help="time one whole solve of CONFIG by the LM solver's pieces instead")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.solve:
+        if not Path(args.solve).is_file():
+            ap.error(f"--solve {args.solve}: no such config file")
+        res = time_solve(args.solve)
+        Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+        return 0
     install_labels()
     P, x = build(args.batch, torch.float64)
     res = dict(batch=args.batch, threads=args.threads, torch=torch.__version__)
