@@ -318,6 +318,9 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
         for r in rows:
             cells = []
             for _name, p in ran.items():
+                if all(x["message"].startswith("not run") for x in p["runs"]):
+                    cells += ["not run", "n/a"]  # refused the problem: no time to compare
+                    continue
                 pg = statistics.fmean(x["wall_s"] for x in p["runs"])
                 cells += [f"{pg:.1f}", f"{r['per_gait_s'] / pg:.3f}"]
             L.append(f"| {r['problem']} | {r['dtype']} | {r['B']} | {r['per_gait_s']:.2f} | "

@@ -39,6 +39,12 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     assert "ratio torchgait/slsqp" in text
     assert "| conv. | cost | peak MiB |" in text and "| cost (median) |" in text
     assert data["info"]["threads"] == 1
+    # a peer that refused every variant has no time to compare with
+    for r in data["peers"]["slsqp"]["runs"]:
+        r["message"] = "not run: too many equalities"
+    again = tmp_path / "AGAIN.md"
+    bench.write_report(again, data["info"], data["rows"], data["peers"], data["throughput"])
+    assert "| not run | n/a |" in again.read_text()
 
 
 def test_sweep_grid_has_b_variants(bench):
