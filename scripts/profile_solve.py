@@ -263,7 +263,8 @@ def time_solve(config: str) -> dict:
     R = sol.result
     out = dict(config=config, wall_s=wall, status=list(R.status),
                iterations=R.iterations.tolist(), evaluations=R.evaluations.tolist(),
-               pieces={k: dict(s=secs[k], calls=calls[k]) for k in secs})
+               pieces={lb: dict(s=secs[lb], calls=calls[lb]) for _, _, lb, _ in pieces
+                       if lb in secs})
     print(f"{config}: {wall:.1f} s, status {out['status']}, iterations {out['iterations']}, "
           f"evaluations {out['evaluations']}")
     for k, v in out["pieces"].items():
