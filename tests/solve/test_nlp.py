@@ -79,14 +79,18 @@ def test_slsqp_runs_and_is_judged_by_torchgait(nlp):
     assert r.converged == model.converged(r.x)[0]
 
 
+def _one_step_problem(segments: int, samples: int, families: tuple) -> GaitProblem:
+    """A one-step level walk ending where it starts, with the families named."""
+    return GaitProblem(load_skeleton(), make_plan(walk_stages(1)), slope_gravity([0.0]),
+                       [-0.5, 0, 0], [-0.5, 0, 0], 0.45, 0.1, 0.01,
+                       ProblemSettings(segments_per_stage=segments, samples_per_segment=samples,
+                                       families=families))
+
+
 @needs_ipopt
 def test_ipopt_runs_on_a_tiny_problem():
     # one step with one segment per stage has fewer equalities than variables
-    skel = load_skeleton()
-    P = GaitProblem(skel, make_plan(walk_stages(1)), slope_gravity([0.0]), [-0.5, 0, 0],
-                    [-0.5, 0, 0], 0.45, 0.1, 0.01,
-                    ProblemSettings(segments_per_stage=3, samples_per_segment=1,
-                                    families=("toe_target", "joint_limits", "duration")))
+    P = _one_step_problem(3, 1, ("toe_target", "joint_limits", "duration"))
     model = GaitNLP(P)
     r = solve_ipopt(model, initial_guess(P)[0].numpy(), max_iter=50, max_time=60)
     assert r.solver == "ipopt" and r.points > 0 and r.jacobians > 0
@@ -94,17 +98,12 @@ def test_ipopt_runs_on_a_tiny_problem():
     assert r.converged  # a few kinematic equalities and bounds: IPOPT meets them
 
 
-
 @needs_ipopt
 def test_ipopt_takes_redundant_contact_equalities_as_a_band():
     # the contact rows of a rigid foot are redundant and outnumber the variables: as strict
     # equalities IPOPT refuses the problem, as the tolerance band it iterates
-    skel = load_skeleton()
-    P = GaitProblem(skel, make_plan(walk_stages(1)), slope_gravity([0.0]), [-0.5, 0, 0],
-                    [-0.5, 0, 0], 0.45, 0.1, 0.01,
-                    ProblemSettings(segments_per_stage=2, samples_per_segment=2,
-                                    families=("toe_target", "contact_height", "contact_slip",
-                                              "contact_drift", "duration")))
+    P = _one_step_problem(2, 2, ("toe_target", "contact_height", "contact_slip",
+                                 "contact_drift", "duration"))
     model = GaitNLP(P)
     assert int(model.eq.sum()) > model.n
     x0 = initial_guess(P)[0].numpy()
@@ -115,6 +114,7 @@ def test_ipopt_takes_redundant_contact_equalities_as_a_band():
     assert band.iterations > 0
     with pytest.raises(ValueError, match="equality_band"):
         solve_ipopt(model, x0, equality_band=1.0)
+
 
 def test_coloring_is_the_greedy_one_on_random_patterns():
     # columns of one colour never share a row, and each column takes the smallest colour

@@ -200,9 +200,10 @@ class _LSQ:
 
     @staticmethod
     def weighted_normal(Js, w, F):
-        """sum_m w_m J_m^T J_m (n, n) and sum_m w_m F_m J_m^T (n,) over the rows m with
-        w_m != 0; w (M,) is a 0/1 mask, or +1 / -1 to add and remove rows of a sum formed
-        before (only the rows named are touched, so a small change costs little)."""
+        """Js (M, n) sparse COO (coalesced), w (M,), F (M,) -> sum_m w_m J_m^T J_m (n, n)
+        dense and sum_m w_m F_m J_m^T (n,), over the rows m with w_m != 0. w is a 0/1 mask,
+        or +1 / -1 to add and remove rows of a sum formed before (only the rows named are
+        touched, so a small change costs little)."""
         rows = Js.indices()[0]
         keep = w[rows] != 0
         idx = Js.indices()[:, keep]
