@@ -2,6 +2,7 @@
 
     python scripts/profile_solve.py [--batch 1] [--evals 5] [--threads 1] [--compile]
     python scripts/profile_solve.py --solve configs/level.yaml [--threads 2]
+    python scripts/profile_solve.py --jacobian-batches 1,4,16 [--evals 5] [--threads 2]
 
 On the paper's level walk (configs/level.yaml; --batch B tiles it into B variants):
   1. torch.profiler on --evals merit + gradient evaluations (one L-BFGS iteration's work)
@@ -18,6 +19,11 @@ With --solve CONFIG, instead: one whole solve of CONFIG's variants (the default 
 and the LM solver, as `torchgait solve` runs it), its wall time split by timers around the
 pieces of solve/gauss_newton.py (the Jacobian, the normal equations, the active-set steps
 and their Cholesky factorisations, the trial residuals), with call counts.
+
+With --jacobian-batches B1,B2,..., instead: for the level walk tiled into each B, the
+median time of one evaluation and of one LM Jacobian (the coloured forward-mode sparse
+Jacobian of solve/gauss_newton.py) in float64 and float32, and the time per gait: whether
+the LM solver's dominant piece gets cheaper per gait with batching.
 """
 
 from __future__ import annotations
@@ -272,6 +278,57 @@ def time_solve(config: str) -> dict:
     return out
 
 
+def time_jacobians(batches, evals: int) -> list[dict]:
+    """Median evaluation and LM Jacobian times at each batch size, float64 and float32."""
+    from torchgait.solve.gauss_newton import _LSQ
+    from torchgait.solve.penalty import SolverSettings
+
+    def median_s(fn):
+        ts = []
+        for _ in range(evals):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return statistics.median(ts)
+
+    rows = []
+    for B in batches:
+        row = dict(batch=B)
+        for name, dtype in (("float64", torch.float64), ("float32", torch.float32)):
+            P, x = build(B, dtype)
+            lsq = _LSQ(P, SolverSettings())
+            _, r, _ = lsq.merit.violation_at(x, torch.ones(B, dtype=torch.bool))
+            lam, rho = torch.zeros_like(r), torch.full((B,), 10.0, dtype=x.dtype)
+            with torch.no_grad():
+                lsq.sparse_jacobian(P, x, lam, rho, clamp=False)  # pattern and colouring
+                row[f"evaluate_{name}_s"] = median_s(lambda P=P, x=x: P.evaluate(x))
+                row[f"jacobian_{name}_s"] = median_s(
+                    lambda P=P, x=x, lsq=lsq, lam=lam, rho=rho:
+                    lsq.sparse_jacobian(P, x, lam, rho, clamp=False))
+            row["n_colors"] = int(lsq.n_colors)
+        row["jacobian_per_gait_float64_s"] = row["jacobian_float64_s"] / B
+        row["float32_speedup"] = row["jacobian_float64_s"] / row["jacobian_float32_s"]
+        rows.append(row)
+    print(f"LM Jacobian of the level walk ({rows[0]['n_colors']} colours), median of {evals}:")
+    print("    B   evaluate   Jacobian   per gait   float32 Jacobian (speed-up)")
+    for r in rows:
+        print(f"{r['batch']:5d} {1e3 * r['evaluate_float64_s']:8.1f} ms "
+              f"{1e3 * r['jacobian_float64_s']:8.0f} ms "
+              f"{1e3 * r['jacobian_per_gait_float64_s']:8.0f} ms "
+              f"{1e3 * r['jacobian_float32_s']:8.0f} ms ({r['float32_speedup']:.2f}x)")
+    return rows
+
+
+def _batches(text: str) -> list[int]:
+    try:
+        out = [int(v) for v in text.split(",")]
+    except ValueError:
+        out = []
+    if not out or min(out) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected batch sizes >= 1, e.g. 1,4,16")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=1)
@@ -282,8 +339,15 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="profile.json")
     ap.add_argument("--solve", metavar="CONFIG",
                     help="time one whole solve of CONFIG by the LM solver's pieces instead")
+    ap.add_argument("--jacobian-batches", type=_batches, metavar="B1,B2,...",
+                    help="time the LM Jacobian per gait at these batch sizes instead")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.jacobian_batches:
+        res = dict(threads=args.threads, torch=torch.__version__,
+                   jacobian=time_jacobians(args.jacobian_batches, args.evals))
+        Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+        return 0
     if args.solve:
         if not Path(args.solve).is_file():
             ap.error(f"--solve {args.solve}: no such config file")
