@@ -1,6 +1,5 @@
 """Smoke test of scripts/benchmark.py on a tiny problem (no timing is asserted)."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -10,11 +9,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("benchmark", ROOT / "scripts" / "benchmark.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def bench(load_script):
+    return load_script("benchmark")
 
 
 def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):

@@ -1,23 +1,12 @@
 """The profiling script's Jacobian timing mode, on the smallest batch."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-def _load():
-    spec = importlib.util.spec_from_file_location("profile_solve", ROOT / "scripts" / "profile_solve.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_jacobian_timing_mode_writes_per_gait_times(tmp_path, capsys):
-    mod = _load()
+def test_jacobian_timing_mode_writes_per_gait_times(load_script, tmp_path, capsys):
+    mod = load_script("profile_solve")
     out = tmp_path / "jac.json"
     threads = torch.get_num_threads()
     try:
