@@ -133,14 +133,20 @@ def profile_merit(P, x, n):
     return summarise(prof, wall, n), prof
 
 
-def profile_lm(P, x):
+def _lsq_at(P, x):
+    """The LM solver's residual (default settings) for P, with zero multipliers and rho 10
+    for every variant of x (B, n): (lsq, lam (B, R), rho (B,))."""
     from torchgait.solve.gauss_newton import _LSQ
     from torchgait.solve.penalty import SolverSettings
 
-    B = P.B
     lsq = _LSQ(P, SolverSettings())
-    _, r, _ = lsq.merit.violation_at(x, torch.ones(B, dtype=torch.bool))
-    lam, rho = torch.zeros_like(r), torch.full((B,), 10.0, dtype=x.dtype)
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(P.B, dtype=torch.bool))
+    return lsq, torch.zeros_like(r), torch.full((P.B,), 10.0, dtype=x.dtype)
+
+
+def profile_lm(P, x):
+    B = P.B
+    lsq, lam, rho = _lsq_at(P, x)
     with torch.no_grad():
         lsq.jacobian(P, x, lam, rho)  # the pattern and colouring, once per problem
 
@@ -280,9 +286,6 @@ def time_solve(config: str) -> dict:
 
 def time_jacobians(batches, evals: int) -> list[dict]:
     """Median evaluation and LM Jacobian times at each batch size, float64 and float32."""
-    from torchgait.solve.gauss_newton import _LSQ
-    from torchgait.solve.penalty import SolverSettings
-
     def median_s(fn):
         ts = []
         for _ in range(evals):
@@ -296,9 +299,7 @@ def time_jacobians(batches, evals: int) -> list[dict]:
         row = dict(batch=B)
         for name, dtype in (("float64", torch.float64), ("float32", torch.float32)):
             P, x = build(B, dtype)
-            lsq = _LSQ(P, SolverSettings())
-            _, r, _ = lsq.merit.violation_at(x, torch.ones(B, dtype=torch.bool))
-            lam, rho = torch.zeros_like(r), torch.full((B,), 10.0, dtype=x.dtype)
+            lsq, lam, rho = _lsq_at(P, x)
             with torch.no_grad():
                 lsq.sparse_jacobian(P, x, lam, rho, clamp=False)  # pattern and colouring
                 row[f"evaluate_{name}_s"] = median_s(lambda P=P, x=x: P.evaluate(x))
