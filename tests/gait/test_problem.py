@@ -316,6 +316,18 @@ def test_guess_on_an_incline_stands_upright_and_keeps_the_feet_reachable(skel):
     assert torch.equal(initial_guess(P0), initial_guess(P0, lean=False))
 
 
+def test_guess_of_a_batch_equals_each_variant_alone(skel):
+    # bitwise: the path of a solve is sensitive to rounding, so a variant's guess must not
+    # depend on which variants share its batch (mixed statures and slopes, a 3-step walk)
+    bodies = scale_skeleton(skel, [Anthropometry(stature=h) for h in (1.55, 1.75, 1.95)])
+    P = GaitProblem(bodies, make_plan(walk_stages(3)), slope_gravity(list(SLOPES), dtype=F64),
+                    x_init=[-0.5, 0.0, 0.0], x_final=[0.5, 0.0, 0.0], mu=0.45, d_min=0.1,
+                    y_max=0.01, settings=ProblemSettings(segments_per_stage=6))
+    x = initial_guess(P)
+    for b in range(P.B):
+        assert torch.equal(x[b:b + 1], initial_guess(P.select([b])))
+
+
 def test_worst_locations_name_the_instant_and_the_item_that_is_violated(skel):
     # a guess whose final toe target is 0.3 m off to the side, and one control point of
     # the right knee pushed 1 rad past its upper limit
