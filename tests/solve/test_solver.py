@@ -172,6 +172,26 @@ def test_kinematic_phase_reaches_millimetres(skel):
         assert float(v[0]) <= Pk.settings.tol(k), k
 
 
+@pytest.mark.parametrize("inner", ["lm", "lbfgs"])
+def test_feasibility_solve_stops_at_its_first_feasible_iterate(skel, inner):
+    # without a cost a variant is done once it meets every tolerance: one iteration fewer
+    # leaves it infeasible (a solver that went on to the end of its inner solve would have
+    # been feasible for a while before it stopped)
+    from dataclasses import replace
+
+    Pk = small_problem(skel, settings=replace(KIN, cost_weights={}))
+    x0 = initial_guess(Pk)
+    run, kw = (solve_batch_lm, dict(max_evals=120, max_inner=15)) if inner == "lm" \
+        else (solve_batch, dict(max_evals=600, max_inner=60))
+    res = run(Pk, x0, SolverSettings(**kw))
+    assert res.status[0] == "converged"
+    k = int(res.iterations[0])
+    short = run(Pk, x0, SolverSettings(**kw, max_iter=k - 1))
+    assert short.status[0] == "max_iter"
+    worst = max(float(v[0]) / Pk.settings.tol(f) for f, v in short.violation.items())
+    assert worst > 1.0
+
+
 def _model(J, F, always, damp, dx):
     """Value and gradient of 0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx."""
     r = F + J @ dx

@@ -339,6 +339,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         done = torch.zeros(B, dtype=torch.bool, device=x0.device)
         done[ii] = ((~accepted) & (m > 1e6)) | (accepted & (rel < 1e-6)) | step_small \
             | (inner[ii] >= s.max_inner)
+        done |= merit.feasible_without_cost(x, running & ~done)
         budget = running & ((iters >= s.max_iter) | (evals >= s.max_evals))
         if bool((done | budget).any()):
             changed = st.update(merit, x, done | budget, done, budget, s)

@@ -166,6 +166,21 @@ class _Merit:
             self._layout(ev)
         return torch.cat([ev.residuals[k] for k in self.names], 1) / self.tol
 
+    def feasible_without_cost(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: the variants of mask (B,) that meet every tolerance at x (B, n), when the
+        problem has no cost term (a feasibility solve); all False when it has one.
+
+        Without a cost nothing is left to minimise once every tolerance is met, so a
+        feasibility solve ends there, not at the end of its inner solve (max_inner more
+        iterations that only shave the residuals further).
+        """
+        out = torch.zeros_like(mask)
+        if self.problem.settings.cost_weights or not bool(mask.any()):
+            return out
+        v, _, ii = self.violation_at(x, mask)
+        out[ii] = v <= 1.0
+        return out
+
     def normalized_violation(self, r: torch.Tensor) -> torch.Tensor:
         """(B, R) normalised residuals -> (B,) worst violation / tolerance."""
         v = torch.where(self.eq, r.abs(), r.clamp(min=0))
@@ -369,6 +384,7 @@ def solve_batch(problem, x0: torch.Tensor, settings: SolverSettings | None = Non
         inner_done = running & ((inner >= s.max_inner) | (stall >= 3)
                                 | (gnorm <= s.inner_gtol * (1 + f.abs()))
                                 | (ls_fail & ~had_memory))
+        inner_done |= merit.feasible_without_cost(x, running & ~inner_done)
         out_of_budget = running & ((iters >= s.max_iter) | (evals >= s.max_evals))
         if bool((inner_done | out_of_budget).any()):
             reset = st.update(merit, x, inner_done | out_of_budget, inner_done, out_of_budget, s)
