@@ -396,7 +396,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--problems", type=_csv(str), default=["level", "sweep"])
-    ap.add_argument("--peers", type=_csv(str), default=["ipopt", "slsqp"])
+    ap.add_argument("--peers", type=_csv(str), default=["ipopt", "slsqp"],
+                    help="comma-separated peers (ipopt, slsqp), or none")
     ap.add_argument("--peer-variants", type=int, default=1)
     ap.add_argument("--peer-max-iter", type=int, default=3000)
     ap.add_argument("--peer-max-time", type=float, default=180.0, help="wall s per peer variant")
@@ -406,6 +407,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
     args = ap.parse_args(argv)
+    if args.peers == ["none"]:
+        args.peers = []
     for d in args.dtype:
         if d not in _DTYPES:
             ap.error(f"--dtype {d!r}: allowed {sorted(_DTYPES)}")
