@@ -92,11 +92,12 @@ class _LSQ:
             out.append((w["total_time"] * ev.stage_durations.sum(-1, keepdim=True) / cs).sqrt())
         return torch.cat(out, 1) if out else ev.t[:, :0]
 
-    def residual(self, sub, x, lam, rho, clamp: bool = True) -> torch.Tensor:
+    def residual(self, sub, x, lam, rho, clamp: bool = True, raw: bool = False):
         """F (B, M) at x (B, n) with multipliers lam (B, R) and weights rho (B,).
 
         clamp=False leaves the inequality rows unclamped (sqrt(rho) (r + lambda/rho)), the
-        linearisation the active-set step needs.
+        linearisation the active-set step needs. raw=True returns (F, r) with the
+        normalised constraint residuals r (B, R) too.
         """
         ev = sub.evaluate(x)
         r = self.merit.residuals(ev)
@@ -104,7 +105,8 @@ class _LSQ:
         shifted = r + lam / rho[:, None]
         if clamp:
             shifted = torch.where(self.merit.eq, shifted, shifted.clamp(min=0))
-        return torch.cat([self.cost_residuals(sub, ev), shifted * sr], 1)
+        F = torch.cat([self.cost_residuals(sub, ev), shifted * sr], 1)
+        return (F, r) if raw else F
 
     def always_active(self, n_rows: int) -> torch.Tensor:
         """(M,) bool: the rows whose square always enters F (cost rows and equalities)."""
@@ -306,6 +308,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         accepted = torch.zeros(len(idx), dtype=torch.bool, device=x0.device)
         step_small = torch.zeros_like(accepted)
         x_new, f_new, m = x[ii].clone(), f0.clone(), mu[ii].clone()
+        r_new = None        # (len(idx), R) constraint residuals at each variant's accepted step
         for _ in range(16):
             todo = ~accepted
             if not bool(todo.any()):
@@ -320,11 +323,12 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             dx = dx * (s.max_step / big.clamp(min=s.max_step))
             xt = x[ii] + dx
             with torch.no_grad():
-                Ft = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii])
+                Ft, rt = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii], raw=True)
             evals[ii] += todo.long()
             ft = (Ft * Ft).sum(-1)
             ok = todo & torch.isfinite(ft) & (ft < f0)
             x_new = torch.where(ok[:, None], xt, x_new)
+            r_new = rt if r_new is None else torch.where(ok[:, None], rt, r_new)
             f_new = torch.where(ok, ft, f_new)
             step_small |= ok & (dx.abs().max(-1).values < 1e-12)
             accepted |= ok
@@ -339,7 +343,13 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         done = torch.zeros(B, dtype=torch.bool, device=x0.device)
         done[ii] = ((~accepted) & (m > 1e6)) | (accepted & (rel < 1e-6)) | step_small \
             | (inner[ii] >= s.max_inner)
-        done |= merit.feasible_without_cost(x, running & ~done)
+        # a feasibility solve ends where a step first meets every tolerance (judged on the
+        # residuals of that step's trial evaluation, no extra evaluation)
+        check = accepted & ~done[ii]
+        if bool(check.any()):
+            mask = torch.zeros_like(done)
+            mask[ii[check]] = True
+            done |= merit.feasible_without_cost(x, mask, r_new[check])
         budget = running & ((iters >= s.max_iter) | (evals >= s.max_evals))
         if bool((done | budget).any()):
             changed = st.update(merit, x, done | budget, done, budget, s)

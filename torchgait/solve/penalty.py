@@ -166,10 +166,13 @@ class _Merit:
             self._layout(ev)
         return torch.cat([ev.residuals[k] for k in self.names], 1) / self.tol
 
-    def feasible_without_cost(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def feasible_without_cost(self, x: torch.Tensor, mask: torch.Tensor,
+                              r: torch.Tensor | None = None) -> torch.Tensor:
         """(B,) bool: the variants of mask (B,) that meet every tolerance at x (B, n), when the
         problem has no cost term (a feasibility solve); all False when it has one.
 
+        r: (M, R) normalised residuals at x of mask's M variants (in index order), when the
+        caller has them (the LM solver's accepted trial steps); else they are evaluated.
         Without a cost nothing is left to minimise once every tolerance is met, so a
         feasibility solve ends there, not at the end of its inner solve (max_inner more
         iterations that only shave the residuals further).
@@ -177,7 +180,10 @@ class _Merit:
         out = torch.zeros_like(mask)
         if self.problem.settings.cost_weights or not bool(mask.any()):
             return out
-        v, _, ii = self.violation_at(x, mask)
+        if r is None:
+            v, _, ii = self.violation_at(x, mask)
+        else:
+            v, ii = self.normalized_violation(r), mask.nonzero().flatten()
         out[ii] = v <= 1.0
         return out
 
