@@ -1,6 +1,7 @@
 """Batched L-BFGS and AL / penalty continuation on reduced gait problems."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -177,8 +178,6 @@ def test_feasibility_solve_stops_at_its_first_feasible_iterate(skel, inner):
     # without a cost a variant is done once it meets every tolerance: one iteration fewer
     # leaves it infeasible (a solver that went on to the end of its inner solve would have
     # been feasible for a while before it stopped)
-    from dataclasses import replace
-
     Pk = small_problem(skel, settings=replace(KIN, cost_weights={}))
     x0 = initial_guess(Pk)
     run, kw = (solve_batch_lm, dict(max_evals=120, max_inner=15)) if inner == "lm" \
