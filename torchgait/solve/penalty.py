@@ -42,7 +42,8 @@ class SolverSettings:
     kinematic_phase: first solve the kinematic families alone (contacts, toe targets,
         limits, foot collision), then go on from there.
     feasibility_phase: then solve every constraint family with the cost switched off (a
-        nonlinear least-squares feasibility problem), then the full problem from there.
+        nonlinear least-squares feasibility problem, which a variant leaves at its first
+        iterate that meets every tolerance), then the full problem from there.
     homotopy: inertia scales in [0, 1) solved, in order, before the feasibility phase proper
         (GaitProblem's ProblemSettings.inertia_scale): 0 is the quasi-static walk.
     polish_phase: a variant whose full phase stops short of tolerance (max_iter or
