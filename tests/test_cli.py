@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from torchgait.cli import EXIT_USAGE, main
+from torchgait.cli import EXIT_USAGE, _progress_worst, main
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT.parent / "shared" / "tools"))
@@ -111,3 +111,9 @@ def test_solve_writes_every_output_and_resumes(tmp_path, capsys):
     # a second run skips converged variants only and ends the same way
     code2, stdout2, _ = run(capsys, "solve", str(cfg), "--out", str(out))
     assert code2 == code
+
+
+def test_progress_shows_a_feasible_violation_below_one():
+    assert _progress_worst({"worst_violation": 0.9985}) == "0.999x tol"
+    assert _progress_worst({"worst_violation": 1.0004}) == "1x tol"
+    assert _progress_worst({"worst_violation": 9238.1}) == "9.24e+03x tol"

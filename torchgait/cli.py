@@ -17,6 +17,12 @@ from pathlib import Path
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USAGE = 0, 1, 2
 
 
+def _progress_worst(e: dict) -> str:
+    """The progress entry's worst violation as a multiple of its tolerance, three significant
+    digits, so that 0.9985 (feasible) does not read as 1x."""
+    return f"{e['worst_violation']:.3g}x tol"
+
+
 def _err(msg: str) -> int:
     print(f"torchgait: error: {msg}", file=sys.stderr)
     return EXIT_USAGE
@@ -195,7 +201,7 @@ def cmd_solve(args) -> int:
                 bar.set_description(f"batch {k + 1}/{len(batches)} {e.get('phase', '')}".rstrip(),
                                     refresh=False)
                 bar.n = e["iteration"]
-                bar.set_postfix(running=e["running"], worst=f"{e['worst_violation']:.2g}x tol",
+                bar.set_postfix(running=e["running"], worst=_progress_worst(e),
                                 rho=f"{e['rho_median']:.0e}", refresh=False)
                 bar.refresh()
 
@@ -268,7 +274,7 @@ def cmd_dataset(args) -> int:
         def cb(e):
             if bar is not None:
                 bar.set_postfix(shard=shard, phase=e.get("phase", ""), it=e["iteration"],
-                                running=e["running"], worst=f"{e['worst_violation']:.2g}x tol",
+                                running=e["running"], worst=_progress_worst(e),
                                 refresh=True)
         return cb
 
