@@ -5,7 +5,13 @@ import math
 import pytest
 import torch
 
-from torchgait.dynamics import STANDARD_GRAVITY, igf_wrench, slope_gravity, trunk_tilt
+from torchgait.dynamics import (
+    STANDARD_GRAVITY,
+    igf_wrench,
+    igf_wrench_jvp,
+    slope_gravity,
+    trunk_tilt,
+)
 from torchgait.model import forward_kinematics, load_skeleton, whole_body_com
 
 F64 = torch.float64
@@ -232,3 +238,28 @@ def test_trunk_tilt_is_measured_from_gravity_on_a_slope():
     f, tilt = trunk_tilt(pelvis, sp3, g)
     assert abs(float(tilt[0, 0])) < 1e-12 and float(f[0, 0]) < 1e-20
     assert float(tilt[0, 1]) == pytest.approx(a, abs=1e-12)
+
+
+@pytest.mark.parametrize("with_pos", [True, False])
+def test_igf_wrench_jvp_equals_forward_mode_autograd(skel, with_pos):
+    """The product / quotient-rule tangents of the wrench equal torch.func.jvp's, on an
+    incline, for K = 3 random directions of the segment COM positions and accelerations."""
+    g = torch.Generator().manual_seed(3)
+    S = skel.segment_mass.shape[-1]
+    pos = torch.randn(2, 4, S, 3, generator=g, dtype=F64) * 0.3 + torch.tensor([0, 0, 0.9], dtype=F64)
+    acc = torch.randn(2, 4, S, 3, generator=g, dtype=F64)
+    grav = slope_gravity([0.0, 0.3])
+    mass = skel.segment_mass.expand(2, S)
+    d_pos = torch.randn(3, *pos.shape, generator=g, dtype=F64)
+    d_acc = torch.randn(3, *acc.shape, generator=g, dtype=F64)
+    got = igf_wrench_jvp(mass, pos, acc, grav, d_pos if with_pos else None, d_acc)
+
+    def f(p, a):
+        w = igf_wrench(mass, p, a, grav)
+        return w.force, w.moment_O, w.zmp, w.yaw, w.normal, w.tangential
+    dp = d_pos if with_pos else torch.zeros_like(d_pos)
+    ref = torch.func.vmap(lambda u, v: torch.func.jvp(f, (pos, acc), (u, v))[1])(dp, d_acc)
+    for name, r in zip(("force", "moment_O", "zmp", "yaw", "normal", "tangential"), ref,
+                       strict=True):
+        torch.testing.assert_close(getattr(got, name), r, rtol=1e-10,
+                                   atol=1e-12 * float(r.abs().max()), msg=name)

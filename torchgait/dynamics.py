@@ -82,6 +82,40 @@ def igf_wrench(mass: torch.Tensor, com_pos: torch.Tensor, com_acc: torch.Tensor,
     return Wrench(R, M_O, zmp, yaw, -Rz, tangential)
 
 
+def igf_wrench_jvp(mass: torch.Tensor, com_pos: torch.Tensor, com_acc: torch.Tensor,
+                   gravity: torch.Tensor, d_pos: torch.Tensor, d_acc: torch.Tensor,
+                   eps: float = 1e-9) -> Wrench:
+    """Directional derivatives of `igf_wrench` along K tangents at once, by the product and
+    quotient rules (equal to forward-mode autograd to rounding, tests/test_dynamics.py).
+
+    Args: as `igf_wrench`, and d_pos, d_acc: (K, B, T, S, 3) tangents of com_pos, com_acc
+        (d_pos None: zero).
+    Returns: Wrench whose fields are the tangents, each (K, *shape of the primal field).
+    """
+    m = mass[:, None, :, None]
+    f_i = m * (gravity[:, None, None, :] - com_acc)
+    R = f_i.sum(2)
+    M_O = torch.linalg.cross(com_pos, f_i, dim=-1).sum(2)
+    Rz = R[..., 2]
+    big = Rz.abs() > eps
+    Rz_safe = torch.where(big, Rz, torch.full_like(Rz, -eps))
+    zx, zy = -M_O[..., 1] / Rz_safe, M_O[..., 0] / Rz_safe
+    t_f = -m * d_acc
+    t_R = t_f.sum(3)
+    t_M = torch.linalg.cross(com_pos.expand_as(t_f), t_f, dim=-1)
+    if d_pos is not None:
+        t_M = t_M + torch.linalg.cross(d_pos, f_i.expand_as(d_pos), dim=-1)
+    t_M = t_M.sum(3)
+    t_Rz = torch.where(big, t_R[..., 2], torch.zeros_like(t_R[..., 2]))
+    t_zx = -t_M[..., 1] / Rz_safe - zx * t_Rz / Rz_safe
+    t_zy = t_M[..., 0] / Rz_safe - zy * t_Rz / Rz_safe
+    t_zmp = torch.stack([t_zx, t_zy, torch.zeros_like(t_zx)], -1)
+    t_yaw = t_M[..., 2] - (t_zx * R[..., 1] + zx * t_R[..., 1] - t_zy * R[..., 0] - zy * t_R[..., 0])
+    rt = torch.sqrt(R[..., 0] ** 2 + R[..., 1] ** 2 + eps ** 2)
+    t_tan = (R[..., 0] * t_R[..., 0] + R[..., 1] * t_R[..., 1]) / rt
+    return Wrench(t_R, t_M, t_zmp, t_yaw, -t_R[..., 2], t_tan)
+
+
 def unit(v: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """v / |v| over the last dim, (..., 3) -> (..., 3)."""
     return v / torch.sqrt((v * v).sum(-1, keepdim=True) + eps)

@@ -10,6 +10,7 @@ from torchgait.model.kinematics import (
     Kinematics,
     axis_angle_to_matrix,
     forward_kinematics,
+    kinematics_jvp,
     whole_body_com,
 )
 
@@ -518,3 +519,51 @@ def test_bad_rate_shapes(skel):
 def test_batch_mismatch(bodies):
     with pytest.raises(ValueError, match="B=3"):
         forward_kinematics(bodies, torch.zeros(2, 1, 31, dtype=F64))
+
+
+# --------------------------------------------------------------------------- written-out jvp
+
+def _vmapped_jvp(skel, q, qd, qdd, dq, dqd, dqdd):
+    def f(a, b, c):
+        k = forward_kinematics(skel, a, b, c)
+        return tuple(getattr(k, n) for n in FIELDS)
+    return torch.func.vmap(lambda u, v, w: torch.func.jvp(f, (q, qd, qdd), (u, v, w)),
+                           out_dims=(None, 0))(dq, dqd, dqdd)[1]
+
+
+@pytest.mark.parametrize("given", [(1, 1, 1), (1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 1, 1)])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_kinematics_jvp_equals_forward_mode_autograd(bodies, given, dtype):
+    """The written-out tangents of every field equal torch.func.jvp's, for three different
+    bodies, K = 4 random directions, and any of dq / dqd / dqdd left out (None = zero)."""
+    traj = Trajectory(3, seed=7, dtype=dtype)
+    q, qd, qdd = traj(torch.linspace(0, 1, 5))
+    sk = bodies.to(dtype=dtype)
+    g = torch.Generator().manual_seed(1)
+    tangents = [torch.randn(4, *q.shape, generator=g, dtype=F64).to(dtype) for _ in range(3)]
+    kin = forward_kinematics(sk, q, qd, qdd)
+    got = kinematics_jvp(sk, kin, q, qd, qdd,
+                         *(t if w else None for t, w in zip(tangents, given, strict=True)))
+    ref = _vmapped_jvp(sk, q, qd, qdd,
+                       *(t if w else torch.zeros_like(t) for t, w in zip(tangents, given, strict=True)))
+    tol = dict(rtol=1e-10, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-4, atol=1e-4)
+    for name, r in zip(FIELDS, ref, strict=True):
+        a = getattr(got, name)
+        if a is None:        # a tangent reported as zero must be zero
+            assert float(r.abs().max()) == 0.0, name
+            continue
+        assert a.shape == (4, *getattr(kin, name).shape) and a.dtype == dtype, name
+        torch.testing.assert_close(a, r, **{k: v * max(1.0, float(r.abs().max()))
+                                             for k, v in tol.items()}, msg=name)
+    # leaving dq out is what spares the positions: they must come back as None then
+    if not given[0]:
+        assert got.frame_pos is None and got.frame_rot is None and got.point_pos is None
+
+
+def test_kinematics_jvp_needs_a_tangent(skel):
+    q = torch.zeros(1, 2, 31, dtype=F64)
+    kin = forward_kinematics(skel, q)
+    with pytest.raises(ValueError, match="at least one"):
+        kinematics_jvp(skel, kin, q, q, q, None, None, None)
+    with pytest.raises(ValueError, match=r"\(K, B, T, D\)"):
+        kinematics_jvp(skel, kin, q, q, q, torch.zeros(3, 1, 2, 30, dtype=F64), None, None)

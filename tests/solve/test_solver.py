@@ -148,10 +148,16 @@ def test_settings_are_validated():
         SolverSettings(lm_step="newton")
 
 
-def test_colored_jacobian_equals_dense(skel):
-    P = small_problem(skel, slopes=(0.0, 0.15))
+@pytest.mark.parametrize("mode", ["pointwise", "colours", "direct"])
+@pytest.mark.parametrize("inertia", [1.0, 0.5])
+def test_colored_jacobian_equals_dense(skel, mode, inertia):
+    """Each way of forming the LM's compressed Jacobian (the chain rule through the samples,
+    the written-out forward mode along the colours, functorch's forward mode along the
+    colours) decompresses to the dense forward-mode Jacobian, with the full dynamics and
+    with the inertia scaled (the homotopy's quasi-static steps)."""
+    P = small_problem(skel, slopes=(0.0, 0.15), settings=replace(SMALL, inertia_scale=inertia))
     x = initial_guess(P)
-    lsq = _LSQ(P, SolverSettings())
+    lsq = _LSQ(P, SolverSettings(lm_jacobian=mode))
     _, r, _ = lsq.merit.violation_at(x, torch.ones(2, dtype=torch.bool))
     torch.manual_seed(0)
     lam = torch.rand_like(r)

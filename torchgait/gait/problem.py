@@ -15,13 +15,14 @@ unit and the cost terms (B,); the solver turns them into a penalised objective.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 
 from .. import spline
-from ..dynamics import igf_wrench, trunk_tilt
-from ..model.kinematics import Kinematics, forward_kinematics
+from ..dynamics import igf_wrench, igf_wrench_jvp, trunk_tilt
+from ..model.kinematics import Kinematics, forward_kinematics, kinematics_jvp
 from ..model.skeleton import Skeleton
 from . import constraints as C
 from .stepping import SteppingPlan
@@ -92,6 +93,7 @@ class Evaluation:
     zmp, com: (B, N, 3); yaw: (B, N); residuals: {family: (B, m_f)} flattened residuals;
     cost: {term: (B,)}; stage_durations: (B, G); tilt: (B, N) trunk tilt [rad];
     weights: (B, N) quadrature weights of Eq. 25 [s].
+    body: the per-sample body quantities the residuals and the cost were computed from.
     """
 
     t: torch.Tensor
@@ -107,6 +109,33 @@ class Evaluation:
     stage_durations: torch.Tensor
     tilt: torch.Tensor
     weights: torch.Tensor
+    body: BodyPieces | None = None
+
+
+class BodyPieces(NamedTuple):
+    """What the residuals and the cost read of the body at each sample, B variants, N
+    samples, P foot points.
+
+    point_pos, point_vel: (B, N, P, 3) foot contact points [m, m/s].
+    pelvis, sp3: (B, N, 3) the pelvis centre and the third spinal joint centre (Eq. 27) [m].
+    com: (B, N, 3) whole-body COM [m]. zmp: (B, N, 3) [m]. yaw: (B, N) yaw moment about the
+    ZMP [N m]. tangential, normal: (B, N) ground reaction in-plane magnitude and normal
+    force [N].
+
+    Each depends on the joint coordinates and their rates at its own sample only (the
+    kinematics and the dynamics are pointwise in time); the LM Jacobian relies on that
+    (solve/gauss_newton.py).
+    """
+
+    point_pos: torch.Tensor
+    point_vel: torch.Tensor
+    pelvis: torch.Tensor
+    sp3: torch.Tensor
+    com: torch.Tensor
+    zmp: torch.Tensor
+    yaw: torch.Tensor
+    tangential: torch.Tensor
+    normal: torch.Tensor
 
 
 def _lever_arms(skel: Skeleton) -> torch.Tensor:
@@ -244,14 +273,21 @@ class GaitProblem:
         return spline.durations_to_knots(gaps)
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, x: torch.Tensor) -> Evaluation:
-        """All residual families and cost terms at x (B, n_var), at the optimiser's samples."""
-        s = self.settings
+    def sample_state(self, x: torch.Tensor):
+        """x (B, n_var) -> q, qd, qdd (B, N, D) at the optimiser's samples, the stage
+        durations (B, G) and the sample times t (B, N)."""
         ctrl, d_stage, d_outer = self.unpack(x)
         knots = self.knots(d_stage, d_outer)
-        t, _ = spline.segment_sample_times(knots, s.samples_per_segment, include_end=True)
-        return self._evaluate(ctrl, d_stage, knots, t, self.sample_segment, self.contact,
-                              self.bos_edges, self.bos_mask, quadrature=True)
+        t, _ = spline.segment_sample_times(knots, self.settings.samples_per_segment,
+                                          include_end=True)
+        q, qd, qdd = spline.evaluate(ctrl, knots, t, self.sample_segment)
+        return q, qd, qdd, d_stage, t
+
+    def evaluate(self, x: torch.Tensor) -> Evaluation:
+        """All residual families and cost terms at x (B, n_var), at the optimiser's samples."""
+        q, qd, qdd, d_stage, t = self.sample_state(x)
+        body, kin = self.body(q, qd, qdd, full=True)
+        return self.assemble(q, qd, qdd, d_stage, t, body, kin)
 
     def evaluate_at(self, x: torch.Tensor, t: torch.Tensor) -> Evaluation:
         """Residuals at arbitrary instants t (1, T) of a single variant (B = 1).
@@ -273,18 +309,68 @@ class GaitProblem:
 
     def _evaluate(self, ctrl, d_stage, knots, t, segment, contact, bos_edges, bos_mask,
                   quadrature: bool):
-        s = self.settings
         q, qd, qdd = spline.evaluate(ctrl, knots, t, segment)
+        body, kin = self.body(q, qd, qdd, full=True)
+        return self.assemble(q, qd, qdd, d_stage, t, body, kin, contact, bos_edges, bos_mask,
+                             quadrature)
+
+    def body(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, full: bool = False):
+        """The kinematics and the dynamics at each instant: q, qd, qdd (B, T, D) ->
+        BodyPieces, or (BodyPieces, Kinematics) when full."""
+        s = self.settings
         kin = forward_kinematics(self.skel, q, qd, qdd)
         acc = kin.com_acc if s.inertia_scale == 1.0 else s.inertia_scale * kin.com_acc
         w = igf_wrench(self.skel.segment_mass, kin.com_pos, acc, self.gravity)
         m = self.skel.segment_mass[:, None, :, None]
         com = (m * kin.com_pos).sum(2) / m.sum(2)
-        pts = kin.point_pos
+        body = BodyPieces(kin.point_pos, kin.point_vel, kin.frame_pos[:, :, self.pelvis_frame],
+                          kin.frame_pos[:, :, self.sp3_frame], com, w.zmp, w.yaw,
+                          w.tangential, w.normal)
+        return (body, kin) if full else body
+
+    def body_jvp(self, q, qd, qdd, *tangents):
+        """`body` and its directional derivatives, written-out forward mode
+        (kinematics_jvp, igf_wrench_jvp).
+
+        q, qd, qdd: (B, T, D); each of `tangents` a triple (dq, dqd, dqdd) of (K, B, T, D)
+        tangents or None (zero). Returns (BodyPieces, [BodyPieces of (K, ...) tangents, one
+        per triple, None for the fields whose tangent is zero]).
+        """
+        s = self.settings
+        body, kin = self.body(q, qd, qdd, full=True)
+        acc = kin.com_acc if s.inertia_scale == 1.0 else s.inertia_scale * kin.com_acc
+        m = self.skel.segment_mass[:, None, :, None]
+        out = []
+        for dq, dqd, dqdd in tangents:
+            tk = kinematics_jvp(self.skel, kin, q, qd, qdd, dq, dqd, dqdd)
+            t_acc = tk.com_acc if s.inertia_scale == 1.0 else s.inertia_scale * tk.com_acc
+            tw = igf_wrench_jvp(self.skel.segment_mass, kin.com_pos, acc, self.gravity,
+                                tk.com_pos, t_acc)
+            if tk.frame_pos is None:        # no position tangent (dq None)
+                t_com = pelvis = sp3 = None
+            else:
+                t_com = (m * tk.com_pos).sum(3) / m.sum(2)
+                pelvis = tk.frame_pos[:, :, :, self.pelvis_frame]
+                sp3 = tk.frame_pos[:, :, :, self.sp3_frame]
+            out.append(BodyPieces(tk.point_pos, tk.point_vel, pelvis, sp3, t_com, tw.zmp,
+                                  tw.yaw, tw.tangential, tw.normal))
+        return body, out
+
+    def assemble(self, q, qd, qdd, d_stage, t, body: BodyPieces, kin: Kinematics | None = None,
+                 contact=None, bos_edges=None, bos_mask=None, quadrature: bool = True
+                 ) -> Evaluation:
+        """The Evaluation of the residual families and the cost terms from the samples'
+        coordinates q, qd, qdd (B, N, D), the stage durations (B, G), the sample times t
+        (B, N) and the body quantities there. contact / bos_edges / bos_mask default to the
+        optimiser's samples'; quadrature=False (arbitrary instants) gives zero weights."""
+        s = self.settings
+        if contact is None:
+            contact, bos_edges, bos_mask = self.contact, self.bos_edges, self.bos_mask
+        pts = body.point_pos
         res = {}
         fam = set(s.families)
         if "zmp" in fam:
-            res["zmp"] = C.zmp_in_bos(w.zmp, pts, bos_edges, bos_mask)
+            res["zmp"] = C.zmp_in_bos(body.zmp, pts, bos_edges, bos_mask)
         if "fca" in fam:
             res["fca"] = C.foot_collision(pts, self.skel.point_names)
         if "joint_limits" in fam:
@@ -297,11 +383,11 @@ class GaitProblem:
         if "static_acceleration" in fam:
             res["static_acceleration"] = C.static_ends(qdd[:, [0, -1]])
         if "yaw" in fam:
-            res["yaw"] = C.yaw_moment(w.yaw, self.y_max)
+            res["yaw"] = C.yaw_moment(body.yaw, self.y_max)
         if "friction" in fam:
-            res["friction"] = C.friction(w.tangential, w.normal, self.mu, self.weight)
+            res["friction"] = C.friction(body.tangential, body.normal, self.mu, self.weight)
         if "contact_slip" in fam:
-            res["contact_slip"] = C.contact_slip(kin.point_vel, contact)
+            res["contact_slip"] = C.contact_slip(body.point_vel, contact)
         if "contact_height" in fam:
             res["contact_height"] = C.contact_height(pts, contact)
         if "contact_drift" in fam:
@@ -320,12 +406,12 @@ class GaitProblem:
             wts = torch.cat([wts, torch.zeros_like(wts[:, :1])], -1)           # (B, N)
         else:  # arbitrary instants (audit): no quadrature
             wts = torch.zeros_like(t)
-        f_utp, tilt = trunk_tilt(kin.frame_pos[:, :, self.pelvis_frame],
-                                 kin.frame_pos[:, :, self.sp3_frame], self.gravity)
+        f_utp, tilt = trunk_tilt(body.pelvis, body.sp3, self.gravity)
         cost = {"utp": (f_utp * wts).sum(-1),
                 "joint_acceleration": ((qdd ** 2).sum(-1) * wts).sum(-1),
                 "total_time": d_stage.sum(-1)}
-        return Evaluation(t, q, qd, qdd, kin, w.zmp, com, w.yaw, res, cost, d_stage, tilt, wts)
+        return Evaluation(t, q, qd, qdd, kin, body.zmp, body.com, body.yaw, res, cost, d_stage,
+                          tilt, wts, body)
 
     def weighted_cost(self, ev: Evaluation) -> torch.Tensor:
         """(B,) the cost the solver minimises: sum of weighted terms."""

@@ -63,6 +63,11 @@ def axis_angle_to_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tenso
 
 
 def _cross(a, b):
+    # broadcasting over leading dimensions of different counts (a tangent's K in front)
+    while a.dim() < b.dim():
+        a = a[None]
+    while b.dim() < a.dim():
+        b = b[None]
     return torch.linalg.cross(a, b, dim=-1)
 
 
@@ -181,6 +186,156 @@ def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None 
     joint_pos = frame_pos.index_select(2, skel.segment_frame.to(q.device))
     return Kinematics(frame_rot, frame_pos, frame_vel, frame_acc, frame_omega, frame_alpha,
                       joint_pos, com_pos, com_vel, com_acc, point_pos, point_vel, point_acc)
+
+
+def _sum(*terms):
+    """Sum of the terms that are not None (None stands for a zero tangent); None if all are."""
+    out = None
+    for t in terms:
+        if t is not None:
+            out = t if out is None else out + t
+    return out
+
+
+def _tcross(a, b):
+    return None if a is None or b is None else _cross(a, b)
+
+
+def _tmul(a, b):
+    return None if a is None or b is None else a * b
+
+
+def kinematics_jvp(skel: Skeleton, kin: Kinematics, q: torch.Tensor, qd: torch.Tensor,
+                   qdd: torch.Tensor, dq: torch.Tensor | None, dqd: torch.Tensor | None,
+                   dqdd: torch.Tensor | None) -> Kinematics:
+    """Directional derivatives of `forward_kinematics` along K tangents at once.
+
+    Forward-mode differentiation written out: every line of the recursion of
+    `forward_kinematics` differentiated by the product rule, with the K tangent directions
+    as a leading dimension of plain tensor operations. It gives what `torch.func.jvp`
+    vmapped over the K directions gives (equal to rounding, tests/model/test_kinematics.py)
+    at a fraction of the cost: the functorch layers cost about 0.1 ms per operator on
+    these small tensors, which made the vmapped jvp overhead-bound.
+
+    Args:
+        skel: the Skeleton of `forward_kinematics`.
+        kin: forward_kinematics(skel, q, qd, qdd), the primal.
+        q, qd, qdd: (B, T, D) joint coordinates and their time derivatives.
+        dq, dqd, dqdd: (K, B, T, D) tangent directions of q, qd, qdd; None for a zero one
+            (a zero dq leaves every position and rotation unchanged, a zero dq and dqd every
+            velocity too, and those parts are skipped).
+    Returns:
+        Kinematics whose fields are the tangents, each (K, *shape of the primal field), or
+        None where the tangent is zero (the positions and rotations when dq is None, the
+        velocities too when dqd is None as well).
+    """
+    given = [t for t in (dq, dqd, dqdd) if t is not None]
+    if not given:
+        raise ValueError("kinematics_jvp needs at least one of dq, dqd, dqdd")
+    K, B, T, D = given[0].shape
+    if q.shape != (B, T, D) or any(t.shape != given[0].shape for t in given):
+        raise ValueError(f"tangents {[tuple(t.shape) for t in given]} do not match q "
+                         f"{tuple(q.shape)} as (K, B, T, D)")
+    opts = dict(dtype=q.dtype, device=q.device)
+    axis_all = skel.dof_axis.to(**opts)
+    offset_all = skel.dof_offset.to(**opts)[:, None]          # (B|1, 1, D, 3)
+    ptype = skel.dof_type.to(q.device)
+    parent_all = skel.dof_parent.to(q.device)
+    levels, parent_slot, inv = _level_maps(skel, q.device)
+    Rs, ps, vs, accs, ws, dws = [], [], [], [], [], []        # tangents, level order
+    sel = lambda a, lv: None if a is None else a[..., lv]  # noqa: E731
+    for k, lv in enumerate(levels):
+        n = lv.numel()
+        axis = axis_all[lv]
+        off = offset_all[:, :, lv]
+        qk, qdk, qddk = q[..., lv], qd[..., lv], qdd[..., lv]
+        tq, tqd, tqdd = sel(dq, lv), sel(dqd, lv), sel(dqdd, lv)   # (K, B, T, n)
+        prism = (ptype[lv] == PRISMATIC)
+        pm = prism.to(q.dtype)
+        rm = 1 - pm
+        if k == 0:
+            Rp = torch.eye(3, **opts).expand(B, T, n, 3, 3)
+            wp = dwp = torch.zeros(B, T, n, 3, **opts)
+            tRp = tpp = tvp = tap = twp = tdwp = None
+        else:
+            par = parent_all[lv]
+            Rp = kin.frame_rot.index_select(2, par)
+            wp, dwp = kin.frame_omega.index_select(2, par), kin.frame_alpha.index_select(2, par)
+            idx = parent_slot[k]
+            tRp, tpp, tvp, tap, twp, tdwp = (None if x[-1] is None else x[-1].index_select(3, idx)
+                                             for x in (Rs, ps, vs, accs, ws, dws))
+        # primal pieces of the recursion
+        a_w = (Rp @ axis[:, :, None])[..., 0]
+        r = (Rp @ off[..., None])[..., 0] + a_w * (pm * qk)[..., None]
+        wxr = _cross(wp, r)
+        wxa = _cross(wp, a_w)
+        # tangents
+        ta = None if tRp is None else (tRp @ axis[:, :, None])[..., 0]
+        tr = _sum(None if tRp is None else (tRp @ off[..., None])[..., 0],
+                  _tmul(ta, (pm * qk)[..., None]),
+                  None if tq is None else a_w * (pm * tq)[..., None])
+        twxr = _sum(_tcross(twp, r), _tcross(wp, tr))
+        twxa = _sum(_tcross(twp, a_w), _tcross(wp, ta))
+        ps.append(_sum(tpp, tr))
+        vs.append(_sum(tvp, twxr, _tmul(ta, (pm * qdk)[..., None]),
+                       None if tqd is None else a_w * (pm * tqd)[..., None]))
+        coriolis = _sum(_tmul(2 * twxa if twxa is not None else None, qdk[..., None]),
+                        None if tqd is None else 2 * wxa * tqd[..., None],
+                        _tmul(ta, qddk[..., None]),
+                        None if tqdd is None else a_w * tqdd[..., None])
+        accs.append(_sum(tap, _tcross(tdwp, r), _tcross(dwp, tr), _tcross(twp, wxr),
+                         _tcross(wp, twxr), _tmul(coriolis, pm[:, None])))
+        if tRp is None and tq is None:
+            Rs.append(None)
+        else:
+            Rot = axis_angle_to_matrix(axis, rm * qk)             # (B, T, n, 3, 3)
+            x_, y_, z_ = axis.unbind(-1)
+            zero = torch.zeros_like(x_)
+            Kx = torch.stack([zero, -z_, y_, z_, zero, -x_, -y_, x_, zero], -1).reshape(n, 3, 3)
+            Rs.append(_sum(None if tRp is None else tRp @ Rot,
+                           None if tq is None else Rp @ ((Rot @ Kx) * (rm * tq)[..., None, None])))
+        ws.append(_sum(twp, _tmul(ta, (rm * qdk)[..., None]),
+                       None if tqd is None else a_w * (rm * tqd)[..., None]))
+        euler = _sum(_tmul(twxa, qdk[..., None]),
+                     None if tqd is None else wxa * tqd[..., None],
+                     _tmul(ta, qddk[..., None]),
+                     None if tqdd is None else a_w * tqdd[..., None])
+        dws.append(_sum(tdwp, _tmul(euler, rm[:, None])))
+
+    def back(xs, shape):
+        # tangents of one field, level order -> (K, B, T, D, ...) in DOF order; None if zero
+        if all(t is None for t in xs):
+            return None
+        full = [torch.zeros(K, B, T, lv.numel(), *shape, **opts) if t is None else
+                t.expand(K, B, T, lv.numel(), *shape) for t, lv in zip(xs, levels, strict=True)]
+        return torch.cat(full, 3).index_select(3, inv)
+
+    t_rot = back(Rs, (3, 3))
+    t_pos, t_vel, t_acc, t_omega, t_alpha = (back(x, (3,)) for x in (ps, vs, accs, ws, dws))
+    pick = lambda a, idx: None if a is None else a.index_select(3, idx)  # noqa: E731
+
+    def attached(frames: torch.Tensor, local: torch.Tensor):
+        frames = frames.to(q.device)
+        loc = local.to(**opts)[:, None, :, :, None]
+        R = kin.frame_rot.index_select(2, frames)
+        r = (R @ loc)[..., 0]
+        w, dw = kin.frame_omega.index_select(2, frames), kin.frame_alpha.index_select(2, frames)
+        wxr = _cross(w, r)
+        tR = pick(t_rot, frames)
+        tr = None if tR is None else (tR @ loc)[..., 0]
+        tw, tdw = pick(t_omega, frames), pick(t_alpha, frames)
+        twxr = _sum(_tcross(tw, r), _tcross(w, tr))
+        pos = _sum(pick(t_pos, frames), tr)
+        vel = _sum(pick(t_vel, frames), twxr)
+        acc = _sum(pick(t_acc, frames), _tcross(tdw, r), _tcross(dw, tr), _tcross(tw, wxr),
+                   _tcross(w, twxr))
+        return pos, vel, acc
+
+    com_pos, com_vel, com_acc = attached(skel.segment_frame, skel.segment_com)
+    point_pos, point_vel, point_acc = attached(skel.point_frame, skel.point_local)
+    joint_pos = pick(t_pos, skel.segment_frame.to(q.device))
+    return Kinematics(t_rot, t_pos, t_vel, t_acc, t_omega, t_alpha, joint_pos, com_pos, com_vel,
+                      com_acc, point_pos, point_vel, point_acc)
 
 
 def whole_body_com(skel: Skeleton, kin: Kinematics) -> tuple[torch.Tensor, torch.Tensor]:

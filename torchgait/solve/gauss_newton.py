@@ -81,8 +81,7 @@ class _LSQ:
         pos = w0 > 0
         sq = torch.where(pos, w0, torch.ones_like(w0)).sqrt() * pos
         if w.get("utp", 0):
-            kin = ev.kin
-            d = kin.frame_pos[:, :, sub.pelvis_frame] - kin.frame_pos[:, :, sub.sp3_frame]
+            d = ev.body.pelvis - ev.body.sp3
             g = sub.gravity / sub.gravity.norm(dim=-1, keepdim=True)
             c = torch.linalg.cross(d, g[:, None].expand_as(d), dim=-1)
             out.append((c * (sq * (w["utp"] / cs) ** 0.5)[..., None]).flatten(1))
@@ -99,7 +98,10 @@ class _LSQ:
         linearisation the active-set step needs. raw=True returns (F, r) with the
         normalised constraint residuals r (B, R) too.
         """
-        ev = sub.evaluate(x)
+        return self.residual_of(sub, sub.evaluate(x), lam, rho, clamp, raw)
+
+    def residual_of(self, sub, ev, lam, rho, clamp: bool = True, raw: bool = False):
+        """`residual` from an Evaluation ev of sub."""
         r = self.merit.residuals(ev)
         sr = rho.sqrt()[:, None]
         shifted = r + lam / rho[:, None]
@@ -165,12 +167,73 @@ class _LSQ:
         n = x.shape[1]
         seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
         seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
+        if self.s.lm_jacobian != "direct":
+            return self._compressed_pointwise(sub, x, lam, rho, clamp, seeds)
         fun = lambda z: self.residual(sub, z, lam, rho, clamp)  # noqa: E731
 
         def jvp_one(t):
             return torch.func.jvp(fun, (x,), (t.expand_as(x),))
 
         return torch.func.vmap(jvp_one, out_dims=(None, 0))(seeds)
+
+    def _compressed_pointwise(self, sub, x, lam, rho, clamp, seeds):
+        """`_compressed` by the chain rule through the samples' coordinates.
+
+        x -> (q, qd, qdd) at the samples (the splines, cheap) -> the body quantities
+        (kinematics and dynamics, the expensive part) -> the residuals (cheap). The body
+        quantities at a sample depend on q, qd, qdd at that sample only, so their Jacobian
+        with respect to the samples' coordinates is found with one tangent per coordinate
+        and per kind (q, qd, qdd: 3 D tangents, each set for every sample at once) instead of
+        one per colour; and a qd tangent leaves the positions untouched, a qdd tangent the
+        velocities as well, so those two pass through only part of the kinematics. The
+        colours' tangents of the body quantities are then contracted from these, and the two
+        cheap ends are differentiated along the colours as before. Equal to the direct
+        forward mode to rounding (tests/solve/test_gauss_newton.py).
+        """
+        jvp, vmap = torch.func.jvp, torch.func.vmap
+        # x -> samples: (q, qd, qdd, d_stage, t) and their tangents along each colour (K, ...)
+        state, dstate = vmap(lambda v: jvp(sub.sample_state, (x,), (v.expand_as(x),)),
+                             out_dims=(None, 0))(seeds)
+        q, qd, qdd = state[:3]
+        D = q.shape[-1]
+        if self.s.lm_jacobian == "pointwise":
+            # (D, B, N, ...) per body quantity: its derivative by coordinate j at every sample,
+            # for q, qd and qdd in turn
+            e = torch.eye(D, dtype=x.dtype, device=x.device)[:, None, None, :].expand(D, *q.shape)
+            body0, (by_q, by_qd, by_qdd) = sub.body_jvp(q, qd, qdd, (e, None, None),
+                                                        (None, e, None), (None, None, e))
+            dq, dqd, dqdd = dstate[:3]                            # (K, B, N, D)
+
+            def along(p0, *by):
+                # sum_j d(piece)/d(coordinate j) times the colour's d(coordinate j); a None
+                # derivative is zero (no position depends on qd, say)
+                out = torch.zeros(dq.shape[0], *p0.shape, dtype=x.dtype, device=x.device)
+                flat_out = out.view(dq.shape[0], *p0.shape[:2], -1)
+                for a, d in zip(by, (dq, dqd, dqdd), strict=True):
+                    if a is None:
+                        continue
+                    a = a.reshape(D, *p0.shape[:2], -1)
+                    # one variant at a time: BLAS picks its kernels by the operands' shapes, and
+                    # a variant's Jacobian must not depend on the batch it is in
+                    for b in range(a.shape[1]):
+                        flat_out[:, b] += torch.einsum("jnf,knj->knf", a[:, b].contiguous(),
+                                                       d[:, b].contiguous())
+                return out
+
+            dbody = type(body0)(*(along(*z) for z in zip(body0, by_q, by_qd, by_qdd,
+                                                          strict=True)))
+        else:
+            body0, (dbody,) = sub.body_jvp(q, qd, qdd, dstate[:3])
+
+        def outer(q_, qd_, qdd_, d_, t_, body_):
+            ev = sub.assemble(q_, qd_, qdd_, d_, t_, body_)
+            return self.residual_of(sub, ev, lam, rho, clamp)
+
+        def jvp_one(dq_, dqd_, dqdd_, dd_, dt_, dbody_):
+            return jvp(outer, (q, qd, qdd, state[3], state[4], body0),
+                       (dq_, dqd_, dqdd_, dd_, dt_, dbody_))
+
+        return vmap(jvp_one, out_dims=(None, 0))(*dstate, dbody)
 
     def jacobian(self, sub, x, lam, rho) -> tuple[torch.Tensor, torch.Tensor]:
         """F (B, M) and the dense J (B, M, n) at x (B, n)."""

@@ -68,6 +68,10 @@ class SolverSettings:
         "active_set" minimises the piecewise-quadratic model in which every inequality the
         step would violate counts too (semismooth Newton, at most active_set_sweeps linear
         solves per trial step).
+    lm_jacobian: how the LM Jacobian is formed: "pointwise" (the default) by the chain rule
+        through the samples' coordinates, whose body quantities are pointwise in time;
+        "direct" by forward mode through the whole residual along each colour. Equal to
+        rounding; "pointwise" is the faster.
     """
 
     method: str = "al"
@@ -95,12 +99,16 @@ class SolverSettings:
     max_step: float = 0.2
     lm_step: str = "active_set"
     active_set_sweeps: int = 6
+    lm_jacobian: str = "pointwise"
 
     def __post_init__(self):
         if self.method not in ("al", "penalty"):
             raise ValueError(f"method = {self.method!r}: allowed 'al' or 'penalty'")
         if self.lm_step not in ("hinge", "active_set"):
             raise ValueError(f"lm_step = {self.lm_step!r}: allowed 'hinge' or 'active_set'")
+        if self.lm_jacobian not in ("pointwise", "colours", "direct"):
+            raise ValueError(f"lm_jacobian = {self.lm_jacobian!r}: allowed 'pointwise', "
+                             "'colours' or 'direct'")
         if self.inner not in ("lm", "lbfgs"):
             raise ValueError(f"inner = {self.inner!r}: allowed 'lm' or 'lbfgs'")
         if not all(0.0 <= h < 1.0 for h in self.homotopy):
