@@ -171,6 +171,34 @@ def test_colored_jacobian_equals_dense(skel, mode, inertia):
         torch.testing.assert_close(F[b], f(x[b]))
 
 
+def test_jacobian_pattern_does_not_depend_on_the_variant_that_finds_it(skel):
+    """The structural pattern (and so the colouring, and every Jacobian value after it) is
+    found once per structure, from whichever variant a process meets first; it must be the
+    same for a level walk and for a shorter body on an incline. (Found at the guess, it used
+    to differ by the entries that vanish in exact arithmetic and by the inequality rows too
+    far from their bound to count, which made a variant's solve depend on what the process
+    had solved before.)"""
+    import importlib
+
+    from torchgait.model.anthropometry import Anthropometry, scale_skeleton
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    pats = []
+    for body, slope in ((skel, 0.0), (scale_skeleton(skel, [Anthropometry(stature=1.55)]), 0.15)):
+        P = small_problem(body, slopes=(slope,))
+        x = initial_guess(P)
+        gn._PATTERNS.clear()
+        gn._COLORINGS.clear()
+        lsq = _LSQ(P, SolverSettings())
+        _, r, _ = lsq.merit.violation_at(x, torch.ones(1, dtype=torch.bool))
+        pats.append(lsq._pattern(P, x, torch.zeros_like(r), torch.full((1,), 10.0,
+                                                                        dtype=x.dtype)))
+    gn._PATTERNS.clear()
+    gn._COLORINGS.clear()
+    assert int(pats[0].sum()) > 0
+    assert torch.equal(pats[0], pats[1])
+
+
 def test_kinematic_phase_reaches_millimetres(skel):
     Pk = small_problem(skel, settings=KIN)
     res = solve_batch_lm(Pk, initial_guess(Pk), SolverSettings(max_evals=120, max_inner=15))
@@ -204,8 +232,11 @@ def _model(J, F, always, damp, dx):
     return 0.5 * (r @ r) + 0.5 * (damp * dx) @ dx, J.T @ r + damp * dx
 
 
+@pytest.mark.parametrize("low_rank", [0, 256])
 @pytest.mark.parametrize("seed", range(4))
-def test_active_set_step_minimises_the_piecewise_quadratic_model(seed):
+def test_active_set_step_minimises_the_piecewise_quadratic_model(seed, low_rank):
+    """Both ways of solving a sweep (a fresh factorisation, low_rank=0; the first factor with
+    the Woodbury identity over the rows that changed) reach the model's minimum."""
     # random sparse least squares with equality rows and inequality rows, some of them
     # inactive at dx = 0 that the plain Gauss-Newton step would push past zero
     g = torch.Generator().manual_seed(seed)
@@ -219,7 +250,10 @@ def test_active_set_step_minimises_the_piecewise_quadratic_model(seed):
     active0 = always | (F > 0)
     JtJ, gr = _LSQ.masked_normal(Js, active0, F)
     torch.testing.assert_close(JtJ, J[active0].T @ J[active0])
-    dx = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=50)
+    dx = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=50, low_rank=low_rank)
+    # more than one sweep was needed (else the low-rank path is not exercised)
+    one = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=1)
+    assert (one - dx).abs().max() > 1e-6
     val, grad = _model(J, F, always, damp, dx)
     # the model is convex and C1: a zero gradient is its minimum
     assert grad.abs().max() < 1e-9

@@ -41,6 +41,10 @@ from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
 # rows); (structure key, active cost terms) -> (pattern, column colours)
 _PATTERNS: dict = {}
 _COLORINGS: dict = {}
+# the structural pattern is the union of the significant entries of the dense Jacobian at
+# this many random points, the guess plus this much noise (lever-scaled units)
+_PATTERN_POINTS = 3
+_PATTERN_NOISE = 0.05
 
 
 def _structure_key(P) -> tuple:
@@ -121,7 +125,7 @@ class _LSQ:
 
         The pattern of every cost term and every constraint row is found once per problem
         structure (model topology, stage sequence, discretisation, families), from a dense
-        Jacobian with every inequality treated as active (lambda huge), at a perturbed point,
+        Jacobian of the unclamped rows (every inequality as if active), at random points,
         under a tilted gravity (level gravity would hide entries that a slope variant has)
         and with the full dynamics (inertia_scale 1), so that no structural entry is missed;
         the phases of a solve (feasibility without cost, full with it) and later solves of
@@ -129,25 +133,41 @@ class _LSQ:
         """
         key = _structure_key(sub)
         if key not in _PATTERNS:
-            big = torch.full_like(lam[:1], 1e6)
-            xp = x[:1] + 1e-3 * torch.randn(x[:1].shape,
-                                            generator=torch.Generator().manual_seed(0),
-                                            dtype=x.dtype).to(x.device)
             one = sub.select([0])
             tilt = torch.tensor([[0.3, 0.2, 0.0]], dtype=x.dtype, device=x.device)
             every_cost = replace(one.settings, inertia_scale=1.0,
                                  cost_weights={t: 1.0 for t in COST_TERMS})
             pat_problem = type(one)(one.skel, one.plan, one.gravity + tilt, one.x_init,
                                     one.x_final, one.mu, one.d_min, one.y_max, every_cost)
-            f = lambda z: self.residual(pat_problem, z[None], big, rho[:1])[0]  # noqa: E731
-            J = _dense_jacobian(f, xp[0])
+            n = x.shape[1]
+            eye = torch.eye(n, dtype=x.dtype, device=x.device)
+            J = torch.zeros(0)
+            for seed in range(_PATTERN_POINTS):
+                xp = x[:1] + _PATTERN_NOISE * torch.randn(
+                    x[:1].shape, generator=torch.Generator().manual_seed(seed),
+                    dtype=x.dtype).to(x.device)
+                # the dense Jacobian, by the pointwise chain rule along the unit vectors
+                Jp = torch.cat([self._compressed_pointwise(pat_problem, xp, lam[:1], rho[:1],
+                                                           False, eye[i:i + 256])[1][:, 0]
+                                for i in range(0, n, 256)]).t().abs()
+                # entries that vanish in exact arithmetic (an outer knot gap seen through
+                # the equal control points of a static end, say, or a whole row that a
+                # static end holds at zero) come out as 0 or as 1e-17 depending on the
+                # point and the body; counting only the entries above 1e-10 of their row's
+                # largest and of the median entry, at any of a few random points, makes
+                # the pattern, and so the colouring and every Jacobian after it, the same
+                # whichever variant of the structure a process meets first (an entry left
+                # out adds at most that much to another column's entry of its colour)
+                typical = Jp[Jp > 0].median()
+                sig = (Jp > 1e-10 * Jp.amax(1, keepdim=True)) & (Jp > 1e-10 * typical)
+                J = sig if J.numel() == 0 else J | sig
             N, D = one.N, one.D
             widths = {"utp": 3 * N, "joint_acceleration": D * N, "total_time": 1}
             rows, start = {}, 0
             for t in COST_TERMS:
                 rows[t] = slice(start, start + widths[t])
                 start += widths[t]
-            _PATTERNS[key] = (J != 0, rows, start)
+            _PATTERNS[key] = (J, rows, start)
         pat, rows, n_cost = _PATTERNS[key]
         active = [rows[t] for t in COST_TERMS if sub.settings.cost_weights.get(t, 0)]
         return torch.cat([pat[r] for r in active] + [pat[n_cost:]], 0)
@@ -284,7 +304,7 @@ class _LSQ:
             return torch.sparse.mm(Jt, Jw).to_dense(), torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
 
     @staticmethod
-    def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int):
+    def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256):
         """The minimiser of the damped piecewise-quadratic model
             0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx,
         A(dx) = always-active rows and the inequality rows with F + J dx > 0, by semismooth
@@ -293,26 +313,49 @@ class _LSQ:
         sees an inequality the step would newly violate (a swing foot pushed below the
         ground while the landing foot is pulled down, say).
 
+        A sweep changes the normal matrix by the few rows that enter or leave the active
+        set, so it is solved with the first sweep's Cholesky factor and the Sherman-
+        Morrison-Woodbury identity over the rows that differ from the first sweep's set (r
+        rows: r triangular solve pairs and an r x r system, against a new factorisation of
+        the n x n matrix); past `low_rank` such rows the matrix is formed and factorised
+        afresh (the updated normal equations, as `weighted_normal` adds and removes rows).
+
         Js: (M, n) sparse J of the unclamped rows; F: (M,) unclamped rows; always: (M,) bool;
         JtJ (n, n), g (n,): the normal equations of the rows active at dx = 0; damp: (n,).
         Returns dx (n,), or zeros when the matrix is not positive definite.
         """
         active = always | (F > 0)
-        dx = torch.zeros_like(g)
-        for k in range(max_sweeps):
-            L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
-            if int(info) != 0:
-                return dx if k else torch.zeros_like(g)
-            dx = -torch.cholesky_solve(g[:, None], L)[:, 0]
-            if k == max_sweeps - 1:         # the plain step (one sweep) stops here
-                break
+        base = active
+        L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
+        if int(info) != 0:
+            return torch.zeros_like(g)
+        dx = -torch.cholesky_solve(g[:, None], L)[:, 0]
+        for _ in range(max_sweeps - 1):     # one sweep (the plain step) stops at the first
             new = always | (F + torch.sparse.mm(Js, dx[:, None])[:, 0] > 0)
             if bool((new == active).all()):
                 break
-            # the rows that enter or leave, added to / taken from the last normal equations
-            dJtJ, dg = _LSQ.weighted_normal(Js, new.to(F.dtype) - active.to(F.dtype), F)
-            JtJ, g = JtJ + dJtJ, g + dg
             active = new
+            rows = (new != base).nonzero().flatten()
+            sign = new[rows].to(F.dtype) * 2 - 1                  # +1 entered, -1 left
+            g_k = g + torch.sparse.mm(Js.index_select(0, rows).t(),
+                                      (sign * F[rows])[:, None])[:, 0]
+            if rows.numel() <= low_rank:
+                U = Js.index_select(0, rows).to_dense()          # (r, n)
+                Z = torch.cholesky_solve(U.t(), L)               # A0^-1 U^T, (n, r)
+                y = torch.cholesky_solve(g_k[:, None], L)[:, 0]
+                cap = torch.diag(sign) + U @ Z                   # diag(s)^-1 = diag(s)
+                w, info = torch.linalg.solve_ex(cap, U @ y)
+                step = -(y - Z @ w)
+                if int(info) == 0 and bool(torch.isfinite(step).all()):
+                    dx = step
+                    continue
+            # many rows changed (or the small system failed): a fresh factorisation
+            dJtJ, dg = _LSQ.weighted_normal(Js, new.to(F.dtype) - base.to(F.dtype), F)
+            JtJ, g, base = JtJ + dJtJ, g + dg, new
+            L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
+            if int(info) != 0:
+                return dx
+            dx = -torch.cholesky_solve(g[:, None], L)[:, 0]
         return dx
 
 
