@@ -61,6 +61,19 @@ def test_sparse_jacobian_matches_finite_differences(nlp):
         assert np.abs(fd - jd).max() <= 1e-5 * (1 + np.abs(jd).max())
 
 
+def test_jacobian_modes_agree(nlp):
+    """The peer's constraint Jacobian is the same whichever way it is formed (the batched
+    solver's default chain rule through the samples, or functorch's forward mode through
+    the whole residual), and an unknown mode is refused by name."""
+    model, x = nlp
+    ref = GaitNLP(model.P, jacobian="direct")
+    assert model.jacobian_mode == "pointwise"
+    np.testing.assert_allclose(model.jacobian_values(x), ref.jacobian_values(x), rtol=1e-9,
+                               atol=1e-9 * np.abs(ref.jacobian_values(x)).max())
+    with pytest.raises(ValueError, match="jacobian = 'fast'.*'pointwise'"):
+        GaitNLP(model.P, jacobian="fast")
+
+
 def test_layout_is_torchgaits_check(nlp):
     model, x = nlp
     c = model.constraints(x)

@@ -7,13 +7,15 @@ integrand |(x_pelv - x_sp3) x g|^2 is):
 
 so Gauss-Newton applies with the residual vector
     F_b = [ c_b ; sqrt(rho_b) (r + lambda/rho) ; sqrt(rho_b) max(0, r + lambda/rho) ].
-Each variant gets its own Jacobian (exact, forward-mode autograd), its own damping
-and its own accept / reject test; nothing is shared across the batch.
+Each variant gets its own Jacobian (exact, forward mode), its own damping and its own
+accept / reject test; nothing is shared across the batch.
 
 The Jacobian is computed column-compressed: a control point only moves the samples of
 the four spline segments it spans, so columns whose row supports are disjoint share one
 forward-mode tangent (greedy column colouring of the structural pattern, found once per
-problem from a dense Jacobian). This cuts the tangents from n (~1300) to ~200.
+problem structure from dense Jacobians). This cuts the tangents from n (~1300) to 134 on
+the paper's walk; solve/jacobian.py forms them (by default through the samples'
+coordinates, with written-out forward-mode kinematics).
 
 The step (SolverSettings.lm_step): "hinge" is the Gauss-Newton step of F as it stands, in
 which an inequality row that is not violated now has a zero row (the clamp) and a step may
@@ -35,6 +37,7 @@ import torch
 
 from ..gait.problem import COST_TERMS
 from .coloring import greedy_coloring
+from .jacobian import compressed_jacobian
 from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
 
 # structure key -> (pattern of every cost term and constraint row, cost rows per term, n cost
@@ -147,8 +150,9 @@ class _LSQ:
                     x[:1].shape, generator=torch.Generator().manual_seed(seed),
                     dtype=x.dtype).to(x.device)
                 # the dense Jacobian, by the pointwise chain rule along the unit vectors
-                Jp = torch.cat([self._compressed_pointwise(pat_problem, xp, lam[:1], rho[:1],
-                                                           False, eye[i:i + 256])[1][:, 0]
+                fun = lambda ev: self.residual_of(pat_problem, ev, lam[:1], rho[:1],  # noqa: E731
+                                                  False)
+                Jp = torch.cat([compressed_jacobian(pat_problem, xp, eye[i:i + 256], fun)[1][:, 0]
                                 for i in range(0, n, 256)]).t().abs()
                 # entries that vanish in exact arithmetic (an outer knot gap seen through
                 # the equal control points of a static end, say, or a whole row that a
@@ -187,73 +191,9 @@ class _LSQ:
         n = x.shape[1]
         seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
         seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
-        if self.s.lm_jacobian != "direct":
-            return self._compressed_pointwise(sub, x, lam, rho, clamp, seeds)
-        fun = lambda z: self.residual(sub, z, lam, rho, clamp)  # noqa: E731
-
-        def jvp_one(t):
-            return torch.func.jvp(fun, (x,), (t.expand_as(x),))
-
-        return torch.func.vmap(jvp_one, out_dims=(None, 0))(seeds)
-
-    def _compressed_pointwise(self, sub, x, lam, rho, clamp, seeds):
-        """`_compressed` by the chain rule through the samples' coordinates.
-
-        x -> (q, qd, qdd) at the samples (the splines, cheap) -> the body quantities
-        (kinematics and dynamics, the expensive part) -> the residuals (cheap). The body
-        quantities at a sample depend on q, qd, qdd at that sample only, so their Jacobian
-        with respect to the samples' coordinates is found with one tangent per coordinate
-        and per kind (q, qd, qdd: 3 D tangents, each set for every sample at once) instead of
-        one per colour; and a qd tangent leaves the positions untouched, a qdd tangent the
-        velocities as well, so those two pass through only part of the kinematics. The
-        colours' tangents of the body quantities are then contracted from these, and the two
-        cheap ends are differentiated along the colours as before. Equal to the direct
-        forward mode to rounding (tests/solve/test_gauss_newton.py).
-        """
-        jvp, vmap = torch.func.jvp, torch.func.vmap
-        # x -> samples: (q, qd, qdd, d_stage, t) and their tangents along each colour (K, ...)
-        state, dstate = vmap(lambda v: jvp(sub.sample_state, (x,), (v.expand_as(x),)),
-                             out_dims=(None, 0))(seeds)
-        q, qd, qdd = state[:3]
-        D = q.shape[-1]
-        if self.s.lm_jacobian == "pointwise":
-            # (D, B, N, ...) per body quantity: its derivative by coordinate j at every sample,
-            # for q, qd and qdd in turn
-            e = torch.eye(D, dtype=x.dtype, device=x.device)[:, None, None, :].expand(D, *q.shape)
-            body0, (by_q, by_qd, by_qdd) = sub.body_jvp(q, qd, qdd, (e, None, None),
-                                                        (None, e, None), (None, None, e))
-            dq, dqd, dqdd = dstate[:3]                            # (K, B, N, D)
-
-            def along(p0, *by):
-                # sum_j d(piece)/d(coordinate j) times the colour's d(coordinate j); a None
-                # derivative is zero (no position depends on qd, say)
-                out = torch.zeros(dq.shape[0], *p0.shape, dtype=x.dtype, device=x.device)
-                flat_out = out.view(dq.shape[0], *p0.shape[:2], -1)
-                for a, d in zip(by, (dq, dqd, dqdd), strict=True):
-                    if a is None:
-                        continue
-                    a = a.reshape(D, *p0.shape[:2], -1)
-                    # one variant at a time: BLAS picks its kernels by the operands' shapes, and
-                    # a variant's Jacobian must not depend on the batch it is in
-                    for b in range(a.shape[1]):
-                        flat_out[:, b] += torch.einsum("jnf,knj->knf", a[:, b].contiguous(),
-                                                       d[:, b].contiguous())
-                return out
-
-            dbody = type(body0)(*(along(*z) for z in zip(body0, by_q, by_qd, by_qdd,
-                                                          strict=True)))
-        else:
-            body0, (dbody,) = sub.body_jvp(q, qd, qdd, dstate[:3])
-
-        def outer(q_, qd_, qdd_, d_, t_, body_):
-            ev = sub.assemble(q_, qd_, qdd_, d_, t_, body_)
-            return self.residual_of(sub, ev, lam, rho, clamp)
-
-        def jvp_one(dq_, dqd_, dqdd_, dd_, dt_, dbody_):
-            return jvp(outer, (q, qd, qdd, state[3], state[4], body0),
-                       (dq_, dqd_, dqdd_, dd_, dt_, dbody_))
-
-        return vmap(jvp_one, out_dims=(None, 0))(*dstate, dbody)
+        return compressed_jacobian(
+            sub, x, seeds, lambda ev: self.residual_of(sub, ev, lam, rho, clamp),  # noqa: B023
+            self.s.lm_jacobian)
 
     def jacobian(self, sub, x, lam, rho) -> tuple[torch.Tensor, torch.Tensor]:
         """F (B, M) and the dense J (B, M, n) at x (B, n)."""

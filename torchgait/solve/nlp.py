@@ -11,10 +11,13 @@ rows that no design variable can move (padding: ZMP edges a stage does not have,
 rows of points off contact, end velocities held by construction) are dropped; they are
 zero at every x.
 
-Derivatives are exact, from torch autograd: the gradient of f by reverse mode, the
-constraint Jacobian by forward mode with column compression (columns whose row supports
-are disjoint share one tangent; the structural pattern is found once per discretisation
-from a dense forward-mode Jacobian). The sparse structure is what IPOPT takes.
+Derivatives are exact: the gradient of f by reverse-mode autograd, the constraint
+Jacobian by forward mode with column compression (columns whose row supports are disjoint
+share one tangent; the structural pattern is found once per discretisation from a dense
+forward-mode Jacobian), formed as the batched solver forms its own (solve/jacobian.py:
+`jacobian="pointwise"`, the default, or "colours" / "direct" with functorch's forward mode
+through the whole residual), so that the peers and torchgait pay the same for a Jacobian.
+The sparse structure is what IPOPT takes.
 
 This reads only the problem's public surface (select, evaluate, weighted_cost, settings);
 the solvers of torchgait do not use it. `solve_ipopt` and `solve_slsqp` run the peers
@@ -31,6 +34,8 @@ import torch
 
 from ..gait import constraints as C
 from .coloring import greedy_coloring
+from .jacobian import MODES as JACOBIAN_MODES
+from .jacobian import compressed_jacobian
 
 # structural patterns, keyed by what fixes them (see _pattern_key)
 _PATTERNS: dict = {}
@@ -62,9 +67,14 @@ class GaitNLP:
     jac_rows, jac_cols: (nnz,) the Jacobian's structural nonzeros.
     """
 
-    def __init__(self, problem, b: int = 0, cost_scale: float = 1e-3):
+    def __init__(self, problem, b: int = 0, cost_scale: float = 1e-3,
+                 jacobian: str = "pointwise"):
+        if jacobian not in JACOBIAN_MODES:
+            raise ValueError(f"jacobian = {jacobian!r}: allowed "
+                             + ", ".join(map(repr, JACOBIAN_MODES)))
         self.P = problem.select([b]) if problem.B > 1 else problem
         self.cost_scale = cost_scale
+        self.jacobian_mode = jacobian
         self.dtype, self.device = self.P.skel.dtype, self.P.skel.device
         self.n = self.P.n_var
         self.counters = Counters()
@@ -180,11 +190,12 @@ class GaitNLP:
         t0 = time.perf_counter()
         xt = self._tensor(x)
 
-        def jvp_one(t):
-            return torch.func.jvp(self._fn, (xt,), (t[None],))[1][0]
+        def outer(ev):
+            return torch.cat([ev.residuals[k] for k in self.names], 1) / self._tol
 
         with torch.no_grad():
-            Jc = torch.func.vmap(jvp_one)(self._seeds)[:, self._rows_t]       # (K, m)
+            _, Jc = compressed_jacobian(self.P, xt, self._seeds, outer, self.jacobian_mode)
+            Jc = Jc[:, 0, self._rows_t]                                        # (K, m)
             vals = Jc[self.colors.to(self.device)[self._c_t], self._r_t]
         self._jac_cache = vals.cpu().numpy().astype(float)
         self.counters.jacobians += 1

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..gait import constraints as C
+from .jacobian import MODES as JACOBIAN_MODES
 from .lbfgs import History, armijo_search
 
 STATUSES = ("converged", "max_iter", "diverged", "infeasible")
@@ -68,10 +69,11 @@ class SolverSettings:
         "active_set" minimises the piecewise-quadratic model in which every inequality the
         step would violate counts too (semismooth Newton, at most active_set_sweeps linear
         solves per trial step).
-    lm_jacobian: how the LM Jacobian is formed: "pointwise" (the default) by the chain rule
-        through the samples' coordinates, whose body quantities are pointwise in time;
-        "direct" by forward mode through the whole residual along each colour. Equal to
-        rounding; "pointwise" is the faster.
+    lm_jacobian: how the LM Jacobian is formed (solve/jacobian.py): "pointwise" (the
+        default; the chain rule through the samples' coordinates, whose body quantities are
+        pointwise in time), "colours" (written-out forward mode of the body along each
+        colour) or "direct" (functorch's forward mode through the whole residual). Equal to
+        rounding; "pointwise" is the fastest.
     """
 
     method: str = "al"
@@ -106,9 +108,9 @@ class SolverSettings:
             raise ValueError(f"method = {self.method!r}: allowed 'al' or 'penalty'")
         if self.lm_step not in ("hinge", "active_set"):
             raise ValueError(f"lm_step = {self.lm_step!r}: allowed 'hinge' or 'active_set'")
-        if self.lm_jacobian not in ("pointwise", "colours", "direct"):
-            raise ValueError(f"lm_jacobian = {self.lm_jacobian!r}: allowed 'pointwise', "
-                             "'colours' or 'direct'")
+        if self.lm_jacobian not in JACOBIAN_MODES:
+            raise ValueError(f"lm_jacobian = {self.lm_jacobian!r}: allowed "
+                             + ", ".join(map(repr, JACOBIAN_MODES)))
         if self.inner not in ("lm", "lbfgs"):
             raise ValueError(f"inner = {self.inner!r}: allowed 'lm' or 'lbfgs'")
         if not all(0.0 <= h < 1.0 for h in self.homotopy):
