@@ -171,6 +171,28 @@ def test_colored_jacobian_equals_dense(skel, mode, inertia):
         torch.testing.assert_close(F[b], f(x[b]))
 
 
+@pytest.mark.parametrize("mode", ["pointwise", "colours", "direct"])
+def test_compressed_jacobian_in_float32_follows_float64(mode):
+    """Every mode of solve/jacobian.py keeps the dtype it is given: float32 in, float32 out,
+    and within float32 rounding of the float64 result."""
+    from torchgait.solve.jacobian import compressed_jacobian
+
+    out = {}
+    x64 = initial_guess(small_problem(load_skeleton(dtype=torch.float64), slopes=(0.0, 0.15)))
+    for dtype in (torch.float64, torch.float32):
+        P = small_problem(load_skeleton(dtype=dtype), slopes=(0.0, 0.15))
+        x = x64.to(dtype)                   # the same point in both
+        seeds = torch.randn(5, x.shape[1], generator=torch.Generator().manual_seed(0),
+                            dtype=torch.float64).to(dtype)
+        F, Jc = compressed_jacobian(P, x, seeds, lambda ev: torch.cat(
+            [v for v in ev.residuals.values()], 1), mode)
+        assert F.dtype == Jc.dtype == dtype and Jc.shape == (5, *F.shape)
+        out[dtype] = Jc
+    ref = out[torch.float64]
+    torch.testing.assert_close(out[torch.float32].double(), ref, rtol=1e-3,
+                               atol=1e-3 * float(ref.abs().max()))
+
+
 def test_jacobian_pattern_does_not_depend_on_the_variant_that_finds_it(skel):
     """The structural pattern (and so the colouring, and every Jacobian value after it) is
     found once per structure, from whichever variant a process meets first; it must be the
