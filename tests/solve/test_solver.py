@@ -82,15 +82,17 @@ KIN = ProblemSettings(segments_per_stage=6, samples_per_segment=1,
                                 "joint_limits", "fca", "static_velocity", "static_acceleration"))
 
 
-@pytest.mark.parametrize("inner", ["lm", "lbfgs"])
+@pytest.mark.parametrize("inner", ["lm", "lm_geodesic", "lbfgs"])
 def test_violation_falls_by_orders_of_magnitude(skel, inner):
     # the kinematic families of a one-step walk (the solver's first phase)
     P = small_problem(skel, settings=KIN)
     x0 = initial_guess(P)
     m = _Merit(P, SolverSettings())
     v0, _, _ = m.violation_at(x0, torch.ones(1, dtype=torch.bool))
-    if inner == "lm":
-        res = solve_batch_lm(P, x0, SolverSettings(max_evals=80, max_inner=10))
+    if inner.startswith("lm"):
+        geo = 0.75 if inner == "lm_geodesic" else 0.0
+        res = solve_batch_lm(P, x0, SolverSettings(max_evals=80, max_inner=10,
+                                                   lm_geodesic=geo))
     else:
         res = solve_batch(P, x0, SolverSettings(max_evals=400, max_inner=60))
     v1, _, _ = m.violation_at(res.x, torch.ones(1, dtype=torch.bool))

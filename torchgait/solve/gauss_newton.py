@@ -299,6 +299,42 @@ class _LSQ:
         return dx
 
 
+def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, evals, ii,
+              h: float = 0.1):
+    """v + a / 2 with the geodesic acceleration a of the LM step v (Transtrum and Sethna,
+    "Improvements to the Levenberg-Marquardt algorithm for nonlinear least-squares
+    minimization", 2012): a = -(J^T J + damp)^-1 J^T F_vv, F_vv the second directional
+    derivative of the residuals along v, here by the difference between the residuals at
+    x + h v and their (clamped) linear model there, over h^2 / 2. Kept where
+    2 |a| / |v| <= alpha in the damping's scaled norm, else v alone. One residual evaluation
+    per variant of `todo` (counted in evals).
+
+    x, v: (b, n); Fu: (b, M) unclamped rows at x; Js: b sparse (M, n); JtJ (b, n, n) of the
+    rows active at x; damp (b, n). Returns (b, n).
+    """
+    with torch.no_grad():
+        Fh = lsq.residual(sub, x + h * v, lam, rho)                 # clamped, (b, M)
+    evals[ii] += todo.long()
+    out = v.clone()
+    for b in range(v.shape[0]):
+        if not bool(todo[b]):
+            continue
+        lin = Fu[b] + h * torch.sparse.mm(Js[b], v[b][:, None])[:, 0]
+        lin = torch.where(always | (lin > 0), lin, torch.zeros_like(lin))
+        fvv = (2.0 / h ** 2) * (Fh[b] - lin)
+        active0 = always | (Fu[b] > 0)
+        L, info = torch.linalg.cholesky_ex(JtJ[b] + torch.diag(damp[b]))
+        if int(info) != 0 or not bool(torch.isfinite(fvv).all()):
+            continue
+        rhs = torch.sparse.mm(Js[b].t(), (fvv * active0)[:, None])
+        a = -torch.cholesky_solve(rhs, L)[:, 0]
+        sd = damp[b].clamp(min=0).sqrt()
+        ratio = 2 * float((sd * a).norm()) / max(float((sd * v[b]).norm()), 1e-300)
+        if ratio <= alpha:
+            out[b] = v[b] + 0.5 * a
+    return out
+
+
 def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = None,
                    progress=None) -> SolveResult:
     """AL / penalty continuation with a batched Levenberg-Marquardt inner solver.
@@ -364,6 +400,9 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                                          sweeps) if bool(todo[b]) else torch.zeros_like(g[b, :, 0])
                      for b in range(len(idx))]
             dx = torch.stack(steps)
+            if s.lm_geodesic > 0:
+                dx = _geodesic(lsq, sub, x[ii], dx, Fu, Js, always, JtJ, m[:, None] * D,
+                               lam_eff()[ii], st.rho[ii], todo, s.lm_geodesic, evals, ii)
             # trust region in the (lever-scaled) variables: at most max_step per entry
             big = dx.abs().max(-1, keepdim=True).values
             dx = dx * (s.max_step / big.clamp(min=s.max_step))

@@ -74,6 +74,9 @@ class SolverSettings:
         pointwise in time), "colours" (written-out forward mode of the body along each
         colour) or "direct" (functorch's forward mode through the whole residual). Equal to
         rounding; "pointwise" is the fastest.
+    lm_geodesic: > 0 adds the geodesic acceleration to each LM trial step where its size
+        relative to the step is at most this (Transtrum and Sethna's alpha, e.g. 0.75);
+        0 (the default) leaves the step as it is.
     """
 
     method: str = "al"
@@ -102,6 +105,7 @@ class SolverSettings:
     lm_step: str = "active_set"
     active_set_sweeps: int = 6
     lm_jacobian: str = "pointwise"
+    lm_geodesic: float = 0.0
 
     def __post_init__(self):
         if self.method not in ("al", "penalty"):
