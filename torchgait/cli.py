@@ -196,8 +196,15 @@ def cmd_solve(args) -> int:
         bar = tqdm(total=batch[0].config.solver.max_iter, desc=f"batch {k + 1}/{len(batches)}",
                    unit="it", file=sys.stderr, dynamic_ncols=True) if tqdm else None
 
-        def progress(e, bar=bar, k=k):
+        phase = [None]
+
+        def progress(e, bar=bar, k=k, phase=phase):
             if bar is not None:
+                if e.get("phase") != phase[0]:
+                    # each phase counts its own iterations: restart the bar's clock, so that
+                    # its rate and time left are the phase's, not the run's so far
+                    phase[0] = e.get("phase")
+                    bar.reset(total=bar.total)
                 bar.set_description(f"batch {k + 1}/{len(batches)} {e.get('phase', '')}".rstrip(),
                                     refresh=False)
                 bar.n = e["iteration"]
