@@ -149,11 +149,11 @@ class _LSQ:
                 xp = x[:1] + _PATTERN_NOISE * torch.randn(
                     x[:1].shape, generator=torch.Generator().manual_seed(seed),
                     dtype=x.dtype).to(x.device)
-                # the dense Jacobian, by the pointwise chain rule along the unit vectors
+                # the dense Jacobian, by the pointwise chain rule along the unit vectors (all at
+                # once: in chunks, the body's derivatives would be found once per chunk)
                 fun = lambda ev: self.residual_of(pat_problem, ev, lam[:1], rho[:1],  # noqa: E731
                                                   False)
-                Jp = torch.cat([compressed_jacobian(pat_problem, xp, eye[i:i + 256], fun)[1][:, 0]
-                                for i in range(0, n, 256)]).t().abs()
+                Jp = compressed_jacobian(pat_problem, xp, eye, fun)[1][:, 0].t().abs()
                 # entries that vanish in exact arithmetic (an outer knot gap seen through
                 # the equal control points of a static end, say, or a whole row that a
                 # static end holds at zero) come out as 0 or as 1e-17 depending on the
