@@ -101,6 +101,7 @@ def test_defaults_as_documented():
     assert (d.segments_per_stage, d.samples_per_segment, d.tolerances) == (6, 1, {})
     s = cfg.solver
     assert s.lm_step == "active_set"
+    assert (s.lm_jacobian, s.lm_geodesic) == ("pointwise", 0.0)
     assert s.cost_scale == 1e-3
     assert (s.method, s.inner, s.kinematic_phase, s.feasibility_phase, s.rho_init, s.rho_growth,
             s.rho_max, s.max_outer, s.max_inner, s.max_iter, s.max_evals, s.history,
@@ -173,6 +174,11 @@ BAD = {
                     ["discretization.tolerances.zmp = 0", "> 0"]),
     "unknown method": ({"solver": {"method": "newton"}},
                        ["solver.method = 'newton'", "must be one of 'al', 'penalty'"]),
+    "unknown lm jacobian": ({"solver": {"lm_jacobian": "reverse"}},
+                            ["solver.lm_jacobian = 'reverse'",
+                             "must be one of 'pointwise', 'colours', 'direct'"]),
+    "negative geodesic": ({"solver": {"lm_geodesic": -0.5}},
+                          ["solver.lm_geodesic = -0.5", ">= 0"]),
     "unknown lm step": ({"solver": {"lm_step": "dogleg"}},
                         ["solver.lm_step = 'dogleg'", "must be one of 'hinge', 'active_set'"]),
     "unknown usd": ({"output": {"usd": "usdz"}}, ["output.usd = 'usdz'", "'usda', 'usdc', 'none'"]),
@@ -537,3 +543,11 @@ def test_fuzz_valid_sweeps(data):
              "gait.d_min": c.gait.d_min, "plan.start_toe[1]": c.plan.start_toe[1]}
     for a, v in sweep.items():
         assert where[a] == v[0], a
+
+
+def test_lm_jacobian_and_geodesic_reach_the_solver(tmp_path):
+    from torchgait.api import solver_settings
+
+    cfg = load_config(_write(tmp_path, "solver: {lm_jacobian: direct, lm_geodesic: 0.75}\n"))
+    s = solver_settings(cfg)
+    assert (s.lm_jacobian, s.lm_geodesic) == ("direct", 0.75)

@@ -50,6 +50,7 @@ def problem_settings(cfg: RunConfig) -> ProblemSettings:
 def solver_settings(cfg: RunConfig) -> SolverSettings:
     s = cfg.solver
     return SolverSettings(method=s.method, inner=s.inner, lm_step=s.lm_step,
+                          lm_jacobian=s.lm_jacobian, lm_geodesic=s.lm_geodesic,
                           kinematic_phase=s.kinematic_phase,
                           feasibility_phase=s.feasibility_phase, homotopy=tuple(s.homotopy),
                           polish_phase=s.polish_phase, polish_cost_rtol=s.polish_cost_rtol,
