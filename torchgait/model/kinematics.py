@@ -52,11 +52,16 @@ class Kinematics:
     point_acc: torch.Tensor
 
 
-def axis_angle_to_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula. axis: (..., 3) unit vectors; angle: (...) [rad] -> (..., 3, 3)."""
+def _skew(axis: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (..., 3, 3) cross-product matrix [a]x, with [a]x b = a x b."""
     x, y, z = axis.unbind(-1)
     zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*axis.shape[:-1], 3, 3)
+    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*axis.shape[:-1], 3, 3)
+
+
+def axis_angle_to_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula. axis: (..., 3) unit vectors; angle: (...) [rad] -> (..., 3, 3)."""
+    K = _skew(axis)
     s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
     eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
     return eye + s * K + (1 - c) * (K @ K)
@@ -289,11 +294,10 @@ def kinematics_jvp(skel: Skeleton, kin: Kinematics, q: torch.Tensor, qd: torch.T
             Rs.append(None)
         else:
             Rot = axis_angle_to_matrix(axis, rm * qk)             # (B, T, n, 3, 3)
-            x_, y_, z_ = axis.unbind(-1)
-            zero = torch.zeros_like(x_)
-            Kx = torch.stack([zero, -z_, y_, z_, zero, -x_, -y_, x_, zero], -1).reshape(n, 3, 3)
+            # d Rot(axis, q) / dq = Rot [axis]x
             Rs.append(_sum(None if tRp is None else tRp @ Rot,
-                           None if tq is None else Rp @ ((Rot @ Kx) * (rm * tq)[..., None, None])))
+                           None if tq is None else
+                           Rp @ ((Rot @ _skew(axis)) * (rm * tq)[..., None, None])))
         ws.append(_sum(twp, _tmul(ta, (rm * qdk)[..., None]),
                        None if tqd is None else a_w * (rm * tqd)[..., None]))
         euler = _sum(_tmul(twxa, qdk[..., None]),
