@@ -59,16 +59,6 @@ def _structure_key(P) -> tuple:
             P.n_var, str(sk.dtype), str(sk.device))
 
 
-def _dense_jacobian(f, x: torch.Tensor, chunk: int = 256) -> torch.Tensor:
-    """(M, n) Jacobian of f: (n,) -> (M,) at x, forward mode, `chunk` tangents per vmapped
-    jvp (torch.func; about 1.4x faster here than torch.autograd.functional.jacobian's
-    vectorised forward mode, and the chunks bound the memory)."""
-    n = x.shape[0]
-    eye = torch.eye(n, dtype=x.dtype, device=x.device)
-    jvp = lambda v: torch.func.jvp(f, (x,), (v,))[1]  # noqa: E731
-    return torch.cat([torch.func.vmap(jvp)(eye[i:i + chunk]) for i in range(0, n, chunk)]).t()
-
-
 class _LSQ:
     """The least-squares residual vector F(x) (B, M) of the AL merit, and its Jacobian."""
 
@@ -142,8 +132,8 @@ class _LSQ:
                                  cost_weights={t: 1.0 for t in COST_TERMS})
             pat_problem = type(one)(one.skel, one.plan, one.gravity + tilt, one.x_init,
                                     one.x_final, one.mu, one.d_min, one.y_max, every_cost)
-            n = x.shape[1]
-            eye = torch.eye(n, dtype=x.dtype, device=x.device)
+            eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
+            fun = lambda ev: self.residual_of(pat_problem, ev, lam[:1], rho[:1], False)  # noqa: E731
             J = torch.zeros(0)
             for seed in range(_PATTERN_POINTS):
                 xp = x[:1] + _PATTERN_NOISE * torch.randn(
@@ -151,8 +141,6 @@ class _LSQ:
                     dtype=x.dtype).to(x.device)
                 # the dense Jacobian, by the pointwise chain rule along the unit vectors (all at
                 # once: in chunks, the body's derivatives would be found once per chunk)
-                fun = lambda ev: self.residual_of(pat_problem, ev, lam[:1], rho[:1],  # noqa: E731
-                                                  False)
                 Jp = compressed_jacobian(pat_problem, xp, eye, fun)[1][:, 0].t().abs()
                 # entries that vanish in exact arithmetic (an outer knot gap seen through
                 # the equal control points of a static end, say, or a whole row that a
