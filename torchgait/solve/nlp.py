@@ -144,7 +144,6 @@ class GaitNLP:
         seeds = torch.zeros(self.n_colors, self.n, dtype=self.dtype)
         seeds[color, torch.arange(self.n)] = 1.0
         self._seeds = seeds.to(self.device)
-        self._fn = self._residual_fn(self.P)
 
     # ------------------------------------------------------------------ evaluations
     def _tensor(self, x) -> torch.Tensor:
