@@ -148,6 +148,10 @@ def test_settings_are_validated():
         SolverSettings(rho_init=0.0)
     with pytest.raises(ValueError, match="lm_step"):
         SolverSettings(lm_step="newton")
+    with pytest.raises(ValueError, match="lm_jacobian = 'reverse'"):
+        SolverSettings(lm_jacobian="reverse")
+    with pytest.raises(ValueError, match="lm_geodesic = -0.5: must be >= 0"):
+        SolverSettings(lm_geodesic=-0.5)
 
 
 @pytest.mark.parametrize("mode", ["pointwise", "colours", "direct"])

@@ -295,7 +295,9 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
     derivative of the residuals along v, here by the difference between the residuals at
     x + h v and their (clamped) linear model there, over h^2 / 2. Kept where
     2 |a| / |v| <= alpha in the damping's scaled norm, else v alone. One residual evaluation
-    per variant of `todo` (counted in evals).
+    per variant of `todo` (counted in evals), and one Cholesky factorisation of the first
+    sweep's matrix, which the active-set step has factorised too (an option, off by
+    default: not worth threading the factor through for it).
 
     x, v: (b, n); Fu: (b, M) unclamped rows at x; Js: b sparse (M, n); JtJ (b, n, n) of the
     rows active at x; damp (b, n). Returns (b, n).

@@ -115,6 +115,8 @@ class SolverSettings:
         if self.lm_jacobian not in JACOBIAN_MODES:
             raise ValueError(f"lm_jacobian = {self.lm_jacobian!r}: allowed "
                              + ", ".join(map(repr, JACOBIAN_MODES)))
+        if not self.lm_geodesic >= 0:
+            raise ValueError(f"lm_geodesic = {self.lm_geodesic!r}: must be >= 0 (0: off)")
         if self.inner not in ("lm", "lbfgs"):
             raise ValueError(f"inner = {self.inner!r}: allowed 'lm' or 'lbfgs'")
         if not all(0.0 <= h < 1.0 for h in self.homotopy):
