@@ -123,8 +123,8 @@ class BodyPieces(NamedTuple):
     force [N].
 
     Each depends on the joint coordinates and their rates at its own sample only (the
-    kinematics and the dynamics are pointwise in time); the LM Jacobian relies on that
-    (solve/gauss_newton.py).
+    kinematics and the dynamics are pointwise in time); the compressed Jacobians of
+    solve/jacobian.py rely on that.
     """
 
     point_pos: torch.Tensor
