@@ -102,6 +102,7 @@ def test_defaults_as_documented():
     s = cfg.solver
     assert s.lm_step == "active_set"
     assert (s.lm_jacobian, s.lm_geodesic) == ("pointwise", 0.0)
+    assert (s.lm_damping, s.lm_damping_switch) == ("adaptive", 10.0)
     assert s.cost_scale == 1e-3
     assert (s.method, s.inner, s.kinematic_phase, s.feasibility_phase, s.rho_init, s.rho_growth,
             s.rho_max, s.max_outer, s.max_inner, s.max_iter, s.max_evals, s.history,
@@ -179,6 +180,10 @@ BAD = {
                              "must be one of 'pointwise', 'colours', 'direct'"]),
     "negative geodesic": ({"solver": {"lm_geodesic": -0.5}},
                           ["solver.lm_geodesic = -0.5", ">= 0"]),
+    "unknown damping": ({"solver": {"lm_damping": "levenberg"}},
+                        ["solver.lm_damping = 'levenberg'", "adaptive", "marquardt"]),
+    "zero damping switch": ({"solver": {"lm_damping_switch": 0}},
+                            ["solver.lm_damping_switch = 0", "> 0"]),
     "unknown lm step": ({"solver": {"lm_step": "dogleg"}},
                         ["solver.lm_step = 'dogleg'", "must be one of 'hinge', 'active_set'"]),
     "unknown usd": ({"output": {"usd": "usdz"}}, ["output.usd = 'usdz'", "'usda', 'usdc', 'none'"]),
@@ -548,6 +553,8 @@ def test_fuzz_valid_sweeps(data):
 def test_lm_jacobian_and_geodesic_reach_the_solver(tmp_path):
     from torchgait.api import solver_settings
 
-    cfg = load_config(_write(tmp_path, "solver: {lm_jacobian: direct, lm_geodesic: 0.75}\n"))
+    cfg = load_config(_write(tmp_path, "solver: {lm_jacobian: direct, lm_geodesic: 0.75, "
+                                       "lm_damping: geometric, lm_damping_switch: 3}\n"))
     s = solver_settings(cfg)
     assert (s.lm_jacobian, s.lm_geodesic) == ("direct", 0.75)
+    assert (s.lm_damping, s.lm_damping_switch) == ("geometric", 3.0)

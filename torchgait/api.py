@@ -51,6 +51,7 @@ def solver_settings(cfg: RunConfig) -> SolverSettings:
     s = cfg.solver
     return SolverSettings(method=s.method, inner=s.inner, lm_step=s.lm_step,
                           lm_jacobian=s.lm_jacobian, lm_geodesic=s.lm_geodesic,
+                          lm_damping=s.lm_damping, lm_damping_switch=s.lm_damping_switch,
                           kinematic_phase=s.kinematic_phase,
                           feasibility_phase=s.feasibility_phase, homotopy=tuple(s.homotopy),
                           polish_phase=s.polish_phase, polish_cost_rtol=s.polish_cost_rtol,

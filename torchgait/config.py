@@ -14,8 +14,9 @@ dataclass field below. Sections and what they hold:
     cost            weights of the cost terms utp, joint_acceleration, total_time
     discretization  segments_per_stage, samples_per_segment, tolerances {family: tol}
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
-                    hinge), lm_jacobian (pointwise | colours | direct), lm_geodesic
-                    (>= 0, 0 off), phases, penalty schedule, cost_scale, budgets, warm_start
+                    hinge), lm_jacobian (pointwise | colours | direct), lm_damping
+                    (adaptive | marquardt | geometric), lm_damping_switch (> 0),
+                    lm_geodesic (>= 0, 0 off), phases, penalty schedule, cost_scale, budgets, warm_start
     output          rate_hz, usd (usda | usdc | none), plots, gif
     run             dtype, device, batch_size
     dataset         backend (local | ray), ray_address, ray_num_cpus, keep_shards:
@@ -216,6 +217,8 @@ class SolverSection:
     inner: str = "lm"
     lm_step: str = "active_set"
     lm_jacobian: str = "pointwise"
+    lm_damping: str = "adaptive"
+    lm_damping_switch: float = 10.0
     lm_geodesic: float = 0.0
     kinematic_phase: bool = False
     feasibility_phase: bool = True
@@ -554,6 +557,8 @@ _SCHEMA: dict[str, Any] = {
         "inner": _choice("lm", "lbfgs"),
         "lm_step": _choice("hinge", "active_set"),
         "lm_jacobian": _choice("pointwise", "colours", "direct"),
+        "lm_damping": _choice("adaptive", "marquardt", "geometric"),
+        "lm_damping_switch": _POSITIVE,
         "lm_geodesic": _num(ge=0),
         "kinematic_phase": _bool,
         "feasibility_phase": _bool,

@@ -11,7 +11,7 @@ from torchgait.gait.guess import initial_guess
 from torchgait.gait.problem import GaitProblem, ProblemSettings
 from torchgait.gait.stepping import make_plan, walk_stages
 from torchgait.model import load_skeleton
-from torchgait.solve.gauss_newton import _LSQ, solve_batch_lm
+from torchgait.solve.gauss_newton import _LSQ, damping_scale, solve_batch_lm
 from torchgait.solve.lbfgs import History, armijo_search
 from torchgait.solve.penalty import SolverSettings, _Merit, solve_batch
 
@@ -82,7 +82,7 @@ KIN = ProblemSettings(segments_per_stage=6, samples_per_segment=1,
                                 "joint_limits", "fca", "static_velocity", "static_acceleration"))
 
 
-@pytest.mark.parametrize("inner", ["lm", "lm_geodesic", "lbfgs"])
+@pytest.mark.parametrize("inner", ["lm", "lm_marquardt", "lm_geodesic", "lbfgs"])
 def test_violation_falls_by_orders_of_magnitude(skel, inner):
     # the kinematic families of a one-step walk (the solver's first phase)
     P = small_problem(skel, settings=KIN)
@@ -91,8 +91,9 @@ def test_violation_falls_by_orders_of_magnitude(skel, inner):
     v0, _, _ = m.violation_at(x0, torch.ones(1, dtype=torch.bool))
     if inner.startswith("lm"):
         geo = 0.75 if inner == "lm_geodesic" else 0.0
+        damping = "marquardt" if inner == "lm_marquardt" else "adaptive"
         res = solve_batch_lm(P, x0, SolverSettings(max_evals=80, max_inner=10,
-                                                   lm_geodesic=geo))
+                                                   lm_geodesic=geo, lm_damping=damping))
     else:
         res = solve_batch(P, x0, SolverSettings(max_evals=400, max_inner=60))
     v1, _, _ = m.violation_at(res.x, torch.ones(1, dtype=torch.bool))
@@ -152,6 +153,48 @@ def test_settings_are_validated():
         SolverSettings(lm_jacobian="reverse")
     with pytest.raises(ValueError, match="lm_geodesic = -0.5: must be >= 0"):
         SolverSettings(lm_geodesic=-0.5)
+    with pytest.raises(ValueError, match="lm_damping = 'levenberg': allowed 'adaptive'"):
+        SolverSettings(lm_damping="levenberg")
+    with pytest.raises(ValueError, match="lm_damping_switch = 0.0: must be > 0"):
+        SolverSettings(lm_damping_switch=0.0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_damping_scale(dtype):
+    # two variants, three variables: a stiff column (a joint's control point under the
+    # yaw-moment rows), a soft one (contact rows only) and one the residuals barely see
+    diag = torch.tensor([[1e12, 1e6, 0.0], [4e8, 1e2, 1e-3]], dtype=dtype)
+    viol = torch.tensor([50.0, 2.0], dtype=dtype)
+    mq = damping_scale(diag, viol, "marquardt")
+    floor = 1e-8 * diag.max(-1).values
+    assert torch.equal(mq, torch.maximum(diag, floor[:, None]))
+    geo = damping_scale(diag, viol, "geometric")
+    torch.testing.assert_close(geo, (mq * diag.mean(-1, keepdim=True)).sqrt())
+    # the stiff column is still damped more than the soft one, by the square root of
+    # Marquardt's ratio
+    torch.testing.assert_close(geo[:, 0] / geo[:, 1], (mq[:, 0] / mq[:, 1]).sqrt())
+    # adaptive: Marquardt above the switch (variant 0), geometric at or below it (variant 1)
+    ad = damping_scale(diag, viol, "adaptive", switch=10.0)
+    assert torch.equal(ad[0], mq[0]) and torch.equal(ad[1], geo[1])
+    assert torch.equal(damping_scale(diag, viol, "adaptive", switch=100.0), geo)
+    assert ad.dtype == dtype and ad.shape == diag.shape
+
+
+def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
+    # every family, no cost (the feasibility phase) on a one-step walk with three segments
+    # per stage: Marquardt's damping, set by the stiff dynamic rows, creeps near feasibility
+    # (34 and 27 LM iterations on the level and 0.30 walks); the adaptive damping needs 14
+    # and 10
+    P = small_problem(skel, slopes=(0.0, 0.3),
+                      settings=ProblemSettings(segments_per_stage=3, samples_per_segment=1,
+                                               cost_weights={}))
+    x0 = initial_guess(P)
+    its = {}
+    for mode in ("marquardt", "adaptive"):
+        res = solve_batch_lm(P, x0, SolverSettings(lm_damping=mode, max_iter=100))
+        assert res.status == ["converged", "converged"], mode
+        its[mode] = res.iterations
+    assert int(its["adaptive"].sum()) <= 0.6 * int(its["marquardt"].sum())
 
 
 @pytest.mark.parametrize("mode", ["pointwise", "colours", "direct"])

@@ -287,6 +287,41 @@ class _LSQ:
         return dx
 
 
+def damping_scale(diag: torch.Tensor, viol: torch.Tensor, mode: str = "adaptive",
+                  switch: float = 10.0) -> torch.Tensor:
+    """(b, n) diagonal D of the LM damping mu D, from diag (b, n) = diag(J^T J) of the
+    active rows and viol (b,) = each variant's worst violation / tolerance.
+
+    "marquardt": D = diag(J^T J), floored at 1e-8 of its largest entry so that a variable
+        the residuals barely see (an outer knot gap, say) cannot take an unbounded step.
+        Scale-free, but the diagonal follows the stiffest rows: the yaw-moment, ZMP and
+        friction rows see the joint accelerations (1 / h^2 for segments of h ~ 0.1 s) and
+        have Jacobian rows 100 to 1000 times longer than the contact rows', so near
+        feasibility the damping of a joint's control points is set by them, and the small
+        corrections the contact rows still need (a stance foot tilted by 2 mm, whose fix
+        lies along directions with singular values 1e-4 .. 1e-6 of the largest) are damped
+        away: the level walk's feasibility phase sat at 1.2 .. 2.4 tolerances for 130 LM
+        iterations.
+    "geometric": the geometric mean of that and its mean over the variables (Levenberg's
+        isotropic damping in the lever-scaled variables): the stiff rows' columns are still
+        damped more, by the square root of their excess. It stalls, though, far from
+        feasibility on the 0.30 incline (16 tolerances of contact height after 13
+        iterations, then no progress), where Marquardt's damping finds its way.
+    "adaptive" (the default): "marquardt" while a variant's worst violation is above
+        `switch` tolerances, "geometric" from there on.
+    Measured on the paper's three walks, feasibility phase, LM iterations to feasibility
+    (level / 0.15 / 0.30): marquardt 149 / 177 / 82; geometric 16 / 14 / max_iter;
+    adaptive with switch 3: 33 / 81 / 21, 10 and 30: 25 / 51 / 21, 100: 25 / 61 / 19.
+    """
+    D = diag.clamp(min=1e-8 * diag.max(-1, keepdim=True).values.clamp(min=1e-300))
+    if mode == "marquardt":
+        return D
+    geo = (D * diag.mean(-1, keepdim=True)).sqrt()
+    if mode == "geometric":
+        return geo
+    return torch.where((viol <= switch)[:, None], geo, D)
+
+
 def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, evals, ii,
               h: float = 0.1):
     """v + a / 2 with the geodesic acceleration a of the LM step v (Transtrum and Sethna,
@@ -343,6 +378,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     x = x0.detach().clone()
     viol, r0, _ = merit.violation_at(x, all_rows)
     st = _State.start(viol, r0.shape[1], s)
+    vcur = viol.clone()     # (B,) worst violation / tolerance at each variant's iterate
     running = st.running
     mu = torch.full((B,), 1e-3, **opts)
     iters = torch.zeros(B, dtype=torch.long, device=x0.device)
@@ -373,10 +409,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             g = g[..., None]
         evals[ii] += 1
         f0 = (F * F).sum(-1)
-        diag = JtJ.diagonal(dim1=1, dim2=2)
-        # Marquardt scaling by the diagonal, floored so that a variable the residuals barely
-        # see (an outer knot gap, say) cannot take an unbounded step
-        D = diag.clamp(min=1e-8 * diag.max(-1, keepdim=True).values.clamp(min=1e-300))
+        D = damping_scale(JtJ.diagonal(dim1=1, dim2=2), vcur[ii], s.lm_damping,
+                          s.lm_damping_switch)
         accepted = torch.zeros(len(idx), dtype=torch.bool, device=x0.device)
         step_small = torch.zeros_like(accepted)
         x_new, f_new, m = x[ii].clone(), f0.clone(), mu[ii].clone()
@@ -410,6 +444,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             m = torch.where(ok, (m / 3).clamp(min=1e-9), torch.where(todo, m * 4, m))
         mu[ii] = m
         x[ii] = x_new
+        vcur[ii] = torch.where(accepted, merit.normalized_violation(r_new), vcur[ii])
         iters[ii] += 1
         inner[ii] += 1
         rel = (f0 - f_new) / f0.clamp(min=1e-300)
@@ -436,4 +471,4 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     return _result(problem, x, st, iters, evals, t_start, log)
 
 
-__all__ = ["solve_batch_lm"]
+__all__ = ["damping_scale", "solve_batch_lm"]

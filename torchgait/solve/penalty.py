@@ -31,6 +31,7 @@ from .jacobian import MODES as JACOBIAN_MODES
 from .lbfgs import History, armijo_search
 
 STATUSES = ("converged", "max_iter", "diverged", "infeasible")
+LM_DAMPINGS = ("adaptive", "marquardt", "geometric")
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,11 @@ class SolverSettings:
         pointwise in time), "colours" (written-out forward mode of the body along each
         colour) or "direct" (functorch's forward mode through the whole residual). Equal to
         rounding; "pointwise" is the fastest.
+    lm_damping: the LM damping's diagonal scaling (solve/gauss_newton.py `damping_scale`):
+        "adaptive" (the default: Marquardt's diag(J^T J) while a variant's worst violation is
+        above lm_damping_switch tolerances, then its geometric mean with Levenberg's
+        isotropic damping), "marquardt" or "geometric" throughout.
+    lm_damping_switch: the violation, in tolerances, below which "adaptive" switches.
     lm_geodesic: > 0 adds the geodesic acceleration to each LM trial step where its size
         relative to the step is at most this (Transtrum and Sethna's alpha, e.g. 0.75);
         0 (the default) leaves the step as it is.
@@ -105,6 +111,8 @@ class SolverSettings:
     lm_step: str = "active_set"
     active_set_sweeps: int = 6
     lm_jacobian: str = "pointwise"
+    lm_damping: str = "adaptive"
+    lm_damping_switch: float = 10.0
     lm_geodesic: float = 0.0
 
     def __post_init__(self):
@@ -115,6 +123,11 @@ class SolverSettings:
         if self.lm_jacobian not in JACOBIAN_MODES:
             raise ValueError(f"lm_jacobian = {self.lm_jacobian!r}: allowed "
                              + ", ".join(map(repr, JACOBIAN_MODES)))
+        if self.lm_damping not in LM_DAMPINGS:
+            raise ValueError(f"lm_damping = {self.lm_damping!r}: allowed "
+                             + ", ".join(map(repr, LM_DAMPINGS)))
+        if not self.lm_damping_switch > 0:
+            raise ValueError(f"lm_damping_switch = {self.lm_damping_switch!r}: must be > 0")
         if not self.lm_geodesic >= 0:
             raise ValueError(f"lm_geodesic = {self.lm_geodesic!r}: must be >= 0 (0: off)")
         if self.inner not in ("lm", "lbfgs"):
