@@ -303,6 +303,36 @@ def _model(J, F, always, damp, dx):
     return 0.5 * (r @ r) + 0.5 * (damp * dx) @ dx, J.T @ r + damp * dx
 
 
+def test_unsettled_active_set_sweeps_return_their_best_step():
+    """With few always-active rows and almost no damping the semismooth Newton sweeps are
+    not monotone: cut off before they settle, the last sweep's step can be worse than the
+    plain Gauss-Newton step (before this was handled: 142 of these 400 x 4 cases). The
+    step returned is the best of the sweeps', never worse than the plain one."""
+    worse_last = 0
+    for seed in range(100):
+        g = torch.Generator().manual_seed(seed)
+        M, n = 40, 12
+        J = torch.randn(M, n, generator=g, dtype=torch.float64)
+        J = J * (torch.rand(M, n, generator=g, dtype=torch.float64) < 0.3)
+        F = torch.randn(M, generator=g, dtype=torch.float64)
+        always = torch.arange(M) < 4
+        damp = torch.full((n,), 1e-6, dtype=torch.float64)
+        Js = J.to_sparse().coalesce()
+        JtJ, gr = _LSQ.masked_normal(Js, always | (F > 0), F)
+        one = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=1)
+        val_one = _model(J, F, always, damp, one)[0]
+        for k in range(2, 6):
+            dk = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=k)
+            assert _model(J, F, always, damp, dk)[0] <= val_one + 1e-12, (seed, k)
+        # the case is real: one more sweep by a fresh solve (no best-of) ends above the
+        # plain step for some of these
+        active = always | (F + J @ one > 0)
+        A = J[active]
+        dx = -torch.linalg.solve(A.T @ A + torch.diag(damp), A.T @ F[active])
+        worse_last += _model(J, F, always, damp, dx)[0] > val_one + 1e-12
+    assert worse_last > 0
+
+
 @pytest.mark.parametrize("low_rank", [0, 256])
 @pytest.mark.parametrize("seed", range(4))
 def test_active_set_step_minimises_the_piecewise_quadratic_model(seed, low_rank):
@@ -328,6 +358,12 @@ def test_active_set_step_minimises_the_piecewise_quadratic_model(seed, low_rank)
     val, grad = _model(J, F, always, damp, dx)
     # the model is convex and C1: a zero gradient is its minimum
     assert grad.abs().max() < 1e-9
+    # a budget of sweeps too small to settle returns the best of its steps: never a model
+    # value above the plain step's
+    val_one, _ = _model(J, F, always, damp, one)
+    for k in range(2, 6):
+        dk = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=k, low_rank=low_rank)
+        assert _model(J, F, always, damp, dk)[0] <= val_one + 1e-12
     # the Gauss-Newton step of the rows active at dx = 0 ignores the other inequalities
     dx_gn = -torch.linalg.solve(JtJ + torch.diag(damp), gr)
     val_gn, _ = _model(J, F, always, damp, dx_gn)

@@ -232,7 +232,8 @@ class _LSQ:
             return torch.sparse.mm(Jt, Jw).to_dense(), torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
 
     @staticmethod
-    def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256):
+    def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256,
+                        Jcsr=None):
         """The minimiser of the damped piecewise-quadratic model
             0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx,
         A(dx) = always-active rows and the inequality rows with F + J dx > 0, by semismooth
@@ -242,36 +243,55 @@ class _LSQ:
         ground while the landing foot is pulled down, say).
 
         A sweep changes the normal matrix by the few rows that enter or leave the active
-        set, so it is solved with the first sweep's Cholesky factor and the Sherman-
-        Morrison-Woodbury identity over the rows that differ from the first sweep's set (r
-        rows: r triangular solve pairs and an r x r system, against a new factorisation of
-        the n x n matrix); past `low_rank` such rows the matrix is formed and factorised
-        afresh (the updated normal equations, as `weighted_normal` adds and removes rows).
+        set, so it is solved with the first sweep's Cholesky factor L and the Sherman-
+        Morrison-Woodbury identity over the r rows U that differ from the first sweep's set
+        (signs S: +1 entered, -1 left): with Z = A0^-1 U^T and y = A0^-1 g_k (one
+        Cholesky solve with r + 1 right-hand sides),
+            dx = -(y - Z w),   (S + U Z) w = U y,
+        an r x r system, against a new factorisation of the n x n matrix. (The same in
+        triangular solves, W = L^-1 U^T, cap S + W^T W, is cheaper but lost the model's
+        minimum by orders of magnitude at the small dampings of the level walk's stall, a
+        row leaving the set making S + U Z nearly singular.) Past `low_rank` such rows the
+        matrix is
+        formed and factorised afresh (the updated normal equations, as `weighted_normal`
+        adds and removes rows).
 
-        Js: (M, n) sparse J of the unclamped rows; F: (M,) unclamped rows; always: (M,) bool;
-        JtJ (n, n), g (n,): the normal equations of the rows active at dx = 0; damp: (n,).
-        Returns dx (n,), or zeros when the matrix is not positive definite.
+        Js: (M, n) sparse COO J of the unclamped rows (Jcsr: the same as CSR, for the
+        products J dx; converted here when not given); F: (M,) unclamped rows; always:
+        (M,) bool; JtJ (n, n), g (n,): the normal equations of the rows active at dx = 0;
+        damp: (n,). Returns dx (n,): the minimiser when the sweeps settle within
+        max_sweeps, else the sweep step of lowest model value; zeros when the matrix is not
+        positive definite.
         """
+        if Jcsr is None:
+            Jcsr = Js.to_sparse_csr()
         active = always | (F > 0)
         base = active
         L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
         if int(info) != 0:
             return torch.zeros_like(g)
+        def model(dx):          # the model's value at dx and its active set there
+            r = F + (Jcsr @ dx[:, None])[:, 0]
+            a = always | (r > 0)
+            return float(0.5 * (r * r * a).sum() + 0.5 * (damp * dx * dx).sum()), a
+
         dx = -torch.cholesky_solve(g[:, None], L)[:, 0]
+        best, best_val = dx, None
         for _ in range(max_sweeps - 1):     # one sweep (the plain step) stops at the first
-            new = always | (F + torch.sparse.mm(Js, dx[:, None])[:, 0] > 0)
+            val, new = model(dx)
             if bool((new == active).all()):
-                break
+                return dx                   # the minimiser on its own active set: the model's
+            if best_val is None or val < best_val:
+                best, best_val = dx, val
             active = new
             rows = (new != base).nonzero().flatten()
-            sign = new[rows].to(F.dtype) * 2 - 1                  # +1 entered, -1 left
-            g_k = g + torch.sparse.mm(Js.index_select(0, rows).t(),
-                                      (sign * F[rows])[:, None])[:, 0]
             if rows.numel() <= low_rank:
+                sign = new[rows].to(F.dtype) * 2 - 1              # +1 entered, -1 left
                 U = Js.index_select(0, rows).to_dense()          # (r, n)
-                Z = torch.cholesky_solve(U.t(), L)               # A0^-1 U^T, (n, r)
-                y = torch.cholesky_solve(g_k[:, None], L)[:, 0]
-                cap = torch.diag(sign) + U @ Z                   # diag(s)^-1 = diag(s)
+                g_k = g + U.t() @ (sign * F[rows])
+                Zy = torch.cholesky_solve(torch.cat([U.t(), g_k[:, None]], 1), L)
+                Z, y = Zy[:, :-1], Zy[:, -1]                    # A0^-1 U^T, A0^-1 g_k
+                cap = torch.diag(sign) + U @ Z                  # diag(s)^-1 = diag(s)
                 w, info = torch.linalg.solve_ex(cap, U @ y)
                 step = -(y - Z @ w)
                 if int(info) == 0 and bool(torch.isfinite(step).all()):
@@ -282,8 +302,13 @@ class _LSQ:
             JtJ, g, base = JtJ + dJtJ, g + dg, new
             L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
             if int(info) != 0:
-                return dx
+                return best
             dx = -torch.cholesky_solve(g[:, None], L)[:, 0]
+        # the sweeps did not settle (semismooth Newton on a piecewise quadratic is not
+        # monotone, and near-singular Woodbury systems at small dampings can throw a sweep
+        # far off): the best of the sweeps' steps
+        if best_val is not None and model(dx)[0] > best_val:
+            return best
         return dx
 
 
@@ -411,6 +436,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         f0 = (F * F).sum(-1)
         D = damping_scale(JtJ.diagonal(dim1=1, dim2=2), vcur[ii], s.lm_damping,
                           s.lm_damping_switch)
+        Jcsr = [J.to_sparse_csr() for J in Js] if active_set else [None] * len(idx)
         accepted = torch.zeros(len(idx), dtype=torch.bool, device=x0.device)
         step_small = torch.zeros_like(accepted)
         x_new, f_new, m = x[ii].clone(), f0.clone(), mu[ii].clone()
@@ -421,8 +447,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 break
             # one sweep of the active-set iteration is the plain Gauss-Newton step
             steps = [lsq.active_set_step(Js[b], Fu[b], always, JtJ[b], g[b, :, 0], m[b] * D[b],
-                                         sweeps) if bool(todo[b]) else torch.zeros_like(g[b, :, 0])
-                     for b in range(len(idx))]
+                                         sweeps, Jcsr=Jcsr[b]) if bool(todo[b])
+                     else torch.zeros_like(g[b, :, 0]) for b in range(len(idx))]
             dx = torch.stack(steps)
             if s.lm_geodesic > 0:
                 dx = _geodesic(lsq, sub, x[ii], dx, Fu, Js, always, JtJ, m[:, None] * D,
