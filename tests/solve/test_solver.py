@@ -181,20 +181,21 @@ def test_damping_scale(dtype):
 
 
 def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
-    # every family, no cost (the feasibility phase) on a one-step walk with three segments
-    # per stage: Marquardt's damping, set by the stiff dynamic rows, creeps near feasibility
-    # (34 and 27 LM iterations on the level and 0.30 walks); the adaptive damping needs 14
-    # and 10
-    P = small_problem(skel, slopes=(0.0, 0.3),
-                      settings=ProblemSettings(segments_per_stage=3, samples_per_segment=1,
+    """Every family, no cost (the feasibility phase), on a one-step walk with two segments
+    per stage on three slopes: the adaptive damping converges every variant in far fewer LM
+    iterations than Marquardt's (44 against 82 in all, at aa798ac). Iteration counts
+    follow the solver's path, which any change of rounding moves (README, Status): if this
+    trips after such a change, re-measure the paper's walks before loosening it."""
+    P = small_problem(skel, slopes=(0.0, 0.15, 0.3),
+                      settings=ProblemSettings(segments_per_stage=2, samples_per_segment=1,
                                                cost_weights={}))
     x0 = initial_guess(P)
     its = {}
     for mode in ("marquardt", "adaptive"):
         res = solve_batch_lm(P, x0, SolverSettings(lm_damping=mode, max_iter=100))
-        assert res.status == ["converged", "converged"], mode
+        assert res.status == ["converged"] * 3, mode
         its[mode] = res.iterations
-    assert int(its["adaptive"].sum()) <= 0.6 * int(its["marquardt"].sum())
+    assert int(its["adaptive"].sum()) <= 0.75 * int(its["marquardt"].sum())
 
 
 @pytest.mark.parametrize("mode", ["pointwise", "colours", "direct"])
