@@ -252,9 +252,8 @@ class _LSQ:
         triangular solves, W = L^-1 U^T, cap S + W^T W, is cheaper but lost the model's
         minimum by orders of magnitude at the small dampings of the level walk's stall, a
         row leaving the set making S + U Z nearly singular.) Past `low_rank` such rows the
-        matrix is
-        formed and factorised afresh (the updated normal equations, as `weighted_normal`
-        adds and removes rows).
+        matrix is formed and factorised afresh (the updated normal equations, as
+        `weighted_normal` adds and removes rows).
 
         Js: (M, n) sparse COO J of the unclamped rows (Jcsr: the same as CSR, for the
         products J dx; converted here when not given); F: (M,) unclamped rows; always:
@@ -270,6 +269,7 @@ class _LSQ:
         L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
         if int(info) != 0:
             return torch.zeros_like(g)
+
         def model(dx):          # the model's value at dx and its active set there
             r = F + (Jcsr @ dx[:, None])[:, 0]
             a = always | (r > 0)
@@ -334,8 +334,8 @@ def damping_scale(diag: torch.Tensor, viol: torch.Tensor, mode: str = "adaptive"
         iterations, then no progress), where Marquardt's damping finds its way.
     "adaptive" (the default): "marquardt" while a variant's worst violation is above
         `switch` tolerances, "geometric" from there on.
-    Measured on the paper's three walks, feasibility phase, LM iterations to feasibility
-    (level / 0.15 / 0.30): marquardt 149 / 177 / 82; geometric 16 / 14 / max_iter;
+    Measured at d2efe55 on the paper's three walks, feasibility phase, LM iterations to
+    feasibility (level / 0.15 / 0.30): marquardt 149 / 177 / 82; geometric 16 / 14 / max_iter;
     adaptive with switch 3: 33 / 81 / 21, 10 and 30: 25 / 51 / 21, 100: 25 / 61 / 19.
     """
     D = diag.clamp(min=1e-8 * diag.max(-1, keepdim=True).values.clamp(min=1e-300))
