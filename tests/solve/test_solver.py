@@ -304,21 +304,27 @@ def _model(J, F, always, damp, dx):
     return 0.5 * (r @ r) + 0.5 * (damp * dx) @ dx, J.T @ r + damp * dx
 
 
+def _random_lsq(seed, n_always, damping):
+    """A random sparse least squares (M = 40 rows, n = 12): J (M, n) dense and Js sparse,
+    F (M,), always (M,) bool (the first n_always rows), damp (n,)."""
+    g = torch.Generator().manual_seed(seed)
+    M, n = 40, 12
+    J = torch.randn(M, n, generator=g, dtype=torch.float64)
+    J = J * (torch.rand(M, n, generator=g, dtype=torch.float64) < 0.3)
+    F = torch.randn(M, generator=g, dtype=torch.float64)
+    always = torch.arange(M) < n_always
+    damp = torch.full((n,), damping, dtype=torch.float64)
+    return J, J.to_sparse().coalesce(), F, always, damp
+
+
 def test_unsettled_active_set_sweeps_return_their_best_step():
     """With few always-active rows and almost no damping the semismooth Newton sweeps are
     not monotone: cut off before they settle, the last sweep's step can be worse than the
-    plain Gauss-Newton step (before this was handled: 142 of these 400 x 4 cases). The
+    plain Gauss-Newton step (before this was handled: 142 of 400 such problems x 4 budgets). The
     step returned is the best of the sweeps', never worse than the plain one."""
     worse_last = 0
     for seed in range(100):
-        g = torch.Generator().manual_seed(seed)
-        M, n = 40, 12
-        J = torch.randn(M, n, generator=g, dtype=torch.float64)
-        J = J * (torch.rand(M, n, generator=g, dtype=torch.float64) < 0.3)
-        F = torch.randn(M, generator=g, dtype=torch.float64)
-        always = torch.arange(M) < 4
-        damp = torch.full((n,), 1e-6, dtype=torch.float64)
-        Js = J.to_sparse().coalesce()
+        J, Js, F, always, damp = _random_lsq(seed, n_always=4, damping=1e-6)
         JtJ, gr = _LSQ.masked_normal(Js, always | (F > 0), F)
         one = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=1)
         val_one = _model(J, F, always, damp, one)[0]
@@ -341,14 +347,7 @@ def test_active_set_step_minimises_the_piecewise_quadratic_model(seed, low_rank)
     the Woodbury identity over the rows that changed) reach the model's minimum."""
     # random sparse least squares with equality rows and inequality rows, some of them
     # inactive at dx = 0 that the plain Gauss-Newton step would push past zero
-    g = torch.Generator().manual_seed(seed)
-    M, n = 40, 12
-    J = torch.randn(M, n, generator=g, dtype=torch.float64)
-    J = J * (torch.rand(M, n, generator=g, dtype=torch.float64) < 0.3)
-    F = torch.randn(M, generator=g, dtype=torch.float64)
-    always = torch.arange(M) < 10
-    damp = torch.full((n,), 1e-2, dtype=torch.float64)
-    Js = J.to_sparse().coalesce()
+    J, Js, F, always, damp = _random_lsq(seed, n_always=10, damping=1e-2)
     active0 = always | (F > 0)
     JtJ, gr = _LSQ.masked_normal(Js, active0, F)
     torch.testing.assert_close(JtJ, J[active0].T @ J[active0])
