@@ -558,3 +558,17 @@ def test_lm_jacobian_and_geodesic_reach_the_solver(tmp_path):
     s = solver_settings(cfg)
     assert (s.lm_jacobian, s.lm_geodesic) == ("direct", 0.75)
     assert (s.lm_damping, s.lm_damping_switch) == ("geometric", 3.0)
+
+
+def test_solver_choices_follow_the_solver(tmp_path):
+    # config.py imports nothing from the solver, so its choice lists are written out: each
+    # value the solver offers must load and reach SolverSettings
+    from torchgait.api import solver_settings
+    from torchgait.solve.jacobian import MODES
+    from torchgait.solve.penalty import LM_DAMPINGS
+
+    for key, values in (("lm_damping", LM_DAMPINGS), ("lm_jacobian", MODES)):
+        for v in values:
+            cfg = load_config(_write(tmp_path, f"solver: {{{key}: {v}}}\n"))
+            assert getattr(solver_settings(cfg), key) == v
+

@@ -436,7 +436,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         f0 = (F * F).sum(-1)
         D = damping_scale(JtJ.diagonal(dim1=1, dim2=2), vcur[ii], s.lm_damping,
                           s.lm_damping_switch)
-        Jcsr = [J.to_sparse_csr() for J in Js] if active_set else [None] * len(idx)
+        Jcsr = [J.to_sparse_csr() for J in Js]      # for the sweeps' products J dx
         accepted = torch.zeros(len(idx), dtype=torch.bool, device=x0.device)
         step_small = torch.zeros_like(accepted)
         x_new, f_new, m = x[ii].clone(), f0.clone(), mu[ii].clone()
