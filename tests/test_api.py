@@ -101,3 +101,34 @@ def test_polish_phase_runs_the_real_solver_on_the_stopped_variants_only():
     with torch.no_grad():
         v = P.violations(P.evaluate(res.x))
     assert all(torch.equal(v[k], res.violation[k]) for k in v)
+
+
+def test_descent_phase_lowers_the_cost_within_every_tolerance_and_batched_equals_alone():
+    """The descent phase after the feasibility phase: on a one-step walk (three segments per
+    stage) on the level and the 0.15 incline it lowers each variant's cost at least
+    fivefold (1.5e-3 -> 3.9e-9 and 4.1e-4 -> 6.1e-5 when written), keeps every family
+    within tolerance and the status `converged`, and solves each variant as it would alone."""
+    import sys
+    from pathlib import Path
+
+    from torchgait.api import solve_phases
+    from torchgait.gait.problem import ProblemSettings
+    from torchgait.model import load_skeleton
+    from torchgait.solve.penalty import SolverSettings
+
+    sys.path.insert(0, str(Path(__file__).parent / "solve"))
+    from test_solver import small_problem
+
+    P = small_problem(load_skeleton(), slopes=(0.0, 0.15),
+                      settings=ProblemSettings(segments_per_stage=3, samples_per_segment=1))
+    x0 = initial_guess(P)
+    off = solve_phases(P, x0, SolverSettings(descent_cycles=0))
+    on = solve_phases(P, x0, SolverSettings())
+    assert off.status == on.status == ["converged", "converged"]
+    assert (on.cost < 0.2 * off.cost).all(), (on.cost, off.cost)
+    for k, v in on.violation.items():
+        assert float(v.max()) <= P.settings.tol(k), k
+    assert (on.iterations > off.iterations).all()
+    alone = solve_phases(P.select([1]), x0[1:], SolverSettings())     # the incline alone
+    assert torch.equal(alone.x[0], on.x[1]) and alone.status[0] == on.status[1]
+    assert int(alone.iterations[0]) == int(on.iterations[1])

@@ -7,6 +7,7 @@ are written by the CLI from the results files only.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -200,9 +201,12 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
         least-squares problem whose solution is a motion that meets the constraints; first
         with the segment accelerations scaled by each of settings.homotopy (0: the
         quasi-static walk, whose ZMP is the COM's projection), then with the full dynamics;
-    full: the cost under every constraint (augmented Lagrangian);
+    full: the cost under every constraint (augmented Lagrangian); with the descent phase
+        on, only for the variants that the feasibility phase left short of tolerance;
     polish (settings.polish_phase): the variants whose full phase stopped short of
-        tolerance, without the cost, from where they stopped (see SolverSettings).
+        tolerance, without the cost, from where they stopped (see SolverSettings);
+    descent (settings.descent_cycles): the variants that converged, cycles of a cost-lowering
+        step along the constraints and a feasibility solve (`_descent`).
     The cost pulls a motion away from the constraints much less from a feasible start than
     from a guess. Iterations, evaluations and wall time of all phases are summed; the status
     is the full phase's. A variant whose full phase ends worse than tolerance while its
@@ -228,7 +232,12 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
                    progress=_tagged(progress, "feasibility"))
         done.append(feas)
         x0 = feas.x
-    res = run(P, x0, settings, progress=_tagged(progress, "full"))
+    if feas is not None and settings.descent_cycles > 0 and P.settings.cost_weights:
+        # the descent phase lowers the cost from the feasible motions; the full phase is
+        # left to the variants the feasibility phase did not bring within tolerance
+        res = _full_where_infeasible(P, feas, settings, run, progress)
+    else:
+        res = run(P, x0, settings, progress=_tagged(progress, "full"))
     for r in done:
         res.iterations = res.iterations + r.iterations
         res.evaluations = res.evaluations + r.evaluations
@@ -237,6 +246,101 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
         _polish(P, res, settings, run, progress)
     if feas is not None:
         _keep_feasible(P, res, feas)
+    if settings.descent_cycles > 0 and P.settings.cost_weights:
+        _descent(P, res, settings, run, progress)
+    return res
+
+
+def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> None:
+    """The descent phase (SolverSettings.descent_cycles), in place on the result.
+
+    The full phase stops at its first inner solve that meets every tolerance, with a merit
+    whose penalty of residuals already within tolerance outweighs the cost by orders of
+    magnitude (the level walk: 161.5 against 0.17), so it leaves the cost almost where the
+    feasibility phase put it. Each cycle here takes one step along the constraints' tangent
+    space that lowers the cost's Gauss-Newton model (`cost_tangent_steps`), scaled by the
+    variant's step fraction, and solves the feasibility problem from there; the result is
+    kept when it meets every tolerance at a lower cost. Nothing is lost: a variant's motion
+    only ever changes to a feasible one of lower cost, and it stays `converged`.
+    """
+    from .solve.gauss_newton import _LSQ, cost_tangent_steps
+
+    s = settings
+    todo = torch.tensor([st == "converged" for st in res.status], dtype=torch.bool)
+    if not bool(todo.any()):
+        return
+    t0 = time.perf_counter()
+    B = P.B
+    with torch.no_grad():
+        cost = P.weighted_cost(P.evaluate(res.x)).clone()
+    alpha = torch.ones(B, dtype=res.x.dtype)
+    misses = torch.zeros(B, dtype=torch.long)
+    cycles = torch.zeros(B, dtype=torch.long)
+    restore = replace(s, max_iter=s.descent_restore_iter, max_evals=3 * s.descent_restore_iter,
+                      cost_scale=s.descent_restore_cost_scale, feasible_stop=True)
+    lsqs = {}
+    tagged = _tagged(progress, "descent")
+    changed = False
+    while bool(todo.any()):
+        idx = todo.nonzero().flatten().tolist()
+        sub = P.select(idx)
+        key = tuple(idx)
+        if key not in lsqs:
+            lsqs.clear()
+            lsqs[key] = _LSQ(sub, s)
+        x = res.x[idx]
+        dx = cost_tangent_steps(sub, x, s, lsqs[key])
+        big = dx.abs().max(-1, keepdim=True).values.clamp(min=1e-300)
+        dx = dx * (s.max_step / big).clamp(max=1.0)
+        a = alpha[idx][:, None].to(x.device)
+        rs = run(sub, x + a * dx, restore, progress=tagged)
+        with torch.no_grad():
+            c_new = sub.weighted_cost(sub.evaluate(rs.x))
+        for j, b in enumerate(idx):
+            res.iterations[b] += rs.iterations[j] + 1
+            res.evaluations[b] += rs.evaluations[j] + 1
+            cycles[b] += 1
+            cb, cn = float(cost[b]), float(c_new[j])
+            if rs.status[j] == "converged" and math.isfinite(cn) and cn < cb:
+                res.x[b] = rs.x[j]
+                cost[b] = cn
+                changed = True
+                alpha[b] = min(1.0, 2 * float(alpha[b]))
+                misses[b] = 0
+                if cb - cn < s.descent_rtol * cb:
+                    todo[b] = False
+            else:
+                alpha[b] = alpha[b] / 4
+                misses[b] += 1
+                if int(misses[b]) >= 3:
+                    todo[b] = False
+            if int(cycles[b]) >= s.descent_cycles:
+                todo[b] = False
+    res.wall_time += time.perf_counter() - t0
+    if changed:
+        _refresh(P, res)
+
+
+def _full_where_infeasible(P: GaitProblem, feas, settings: SolverSettings, run, progress):
+    """The full phase's result (B variants) when it runs only where the feasibility phase's
+    result feas did not converge: the others keep their feasible motion, `converged`, with
+    no full-phase iterations (feas's are added by the caller)."""
+    B = P.B
+    zeros = torch.zeros(B, dtype=torch.long, device=feas.x.device)
+    res = SolveResult(feas.x.clone(), list(feas.status), zeros.clone(), zeros.clone(),
+                      zeros.clone(), feas.rho.clone(), {}, feas.cost, 0.0)
+    todo = [b for b, st in enumerate(feas.status) if st != "converged"]
+    if todo:
+        sub = run(P.select(todo), feas.x[todo], settings, progress=_tagged(progress, "full"))
+        for j, b in enumerate(todo):
+            res.x[b] = sub.x[j]
+            res.status[b] = sub.status[j]
+            res.iterations[b] = sub.iterations[j]
+            res.evaluations[b] = sub.evaluations[j]
+            res.outer[b] = sub.outer[j]
+            res.rho[b] = sub.rho[j]
+        res.wall_time, res.log = sub.wall_time, sub.log
+    _refresh(P, res)
     return res
 
 

@@ -387,3 +387,48 @@ def test_weighted_normal_adds_and_removes_rows():
     dJ, dg = _LSQ.weighted_normal(Js, b.double() - a.double(), F)
     torch.testing.assert_close(JtJ + dJ, J[b].T @ J[b])
     torch.testing.assert_close(gr + dg, J[b].T @ F[b])
+
+
+def test_cost_tangent_steps_lower_the_cost_model_along_the_constraints(skel):
+    """The descent phase's trial step minimises |F_c + J_c dx|^2 + |J_e dx|^2 (+ damping),
+    J_e the equality rows (weighted by descent_rho): below its value at dx = 0, |F_c|^2, so
+    it lowers the cost's Gauss-Newton model and moves the linearised equality rows by at
+    most |F_c|. A step that still chased the residuals' values would
+    break that bound at this perturbed guess, whose residuals are hundreds of tolerances. Each
+    variant's step is its own: the batch of two equals the two alone."""
+    from torchgait.solve.gauss_newton import cost_tangent_steps
+
+    P = small_problem(skel, slopes=(0.0, 0.15))
+    x = initial_guess(P)        # upright: a tilted trunk so that the cost has some way to fall
+    x = x + 0.05 * torch.randn(x.shape, generator=torch.Generator().manual_seed(1),
+                               dtype=x.dtype)
+    s = SolverSettings()
+    dx = cost_tangent_steps(P, x, s)
+    lsq = _LSQ(P, s)
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(2, dtype=torch.bool))
+    rho = torch.full((2,), s.descent_rho, dtype=x.dtype)
+    F, J = lsq.jacobian(P, x, torch.zeros_like(r), rho)
+    F0, J0 = lsq._compressed(P, x, torch.zeros_like(r), rho, clamp=False)
+    Ju = (J0[lsq.colors].permute(1, 2, 0) * lsq.pattern.to(x.dtype)[None])
+    nc = F.shape[1] - r.shape[1]
+    assert float(r.abs().max()) > 100
+    ratios = []
+    for b in range(2):
+        Fc, Jc = F[b, :nc], Ju[b, :nc]
+        before, after = float(Fc @ Fc), float(((Fc + Jc @ dx[b]) ** 2).sum())
+        assert after < before
+        ratios.append(after / before)
+        moved = Ju[b, nc:][lsq.merit.eq] @ dx[b]
+        assert float(moved @ moved) <= before
+        alone = cost_tangent_steps(P.select([b]), x[b:b + 1], s)
+        assert torch.equal(alone[0], dx[b])
+    assert min(ratios) < 0.1            # 0.79 and 0.021 when written
+
+
+def test_descent_settings_are_validated():
+    with pytest.raises(ValueError, match="descent_cycles = -1: must be an integer >= 0"):
+        SolverSettings(descent_cycles=-1)
+    with pytest.raises(ValueError, match="descent_rtol = 0.0: must be > 0"):
+        SolverSettings(descent_rtol=0.0)
+    with pytest.raises(ValueError, match="descent_restore_iter = 0"):
+        SolverSettings(descent_restore_iter=0)

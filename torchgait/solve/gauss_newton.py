@@ -347,6 +347,47 @@ def damping_scale(diag: torch.Tensor, viol: torch.Tensor, mode: str = "adaptive"
     return torch.where((viol <= switch)[:, None], geo, D)
 
 
+def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
+                       lsq: _LSQ | None = None) -> torch.Tensor:
+    """(B, n) steps from x (B, n) that lower each variant's cost and hold its equality
+    constraints' linearisation where it is: the descent phase's trial steps
+    (api.solve_phases).
+
+    Each step is the minimiser of
+        |F_c + J_c dx|^2 + descent_rho |J_e dx|^2 + descent_mu dx^T D dx,
+    the Gauss-Newton model of the cost rows (F_c, J_c) with the equality rows' Jacobian
+    J_e (normalised by their tolerances) held at its present values, damped lightly by
+    descent_mu times the geometric damping scale D (`damping_scale`). It moves along the
+    equalities' tangent space; the inequalities are left out of it, and what the step does
+    to them, with the second-order violations it leaves (the yaw, ZMP and contact rows are
+    curved on the scale of their tolerances), is for the feasibility solve that follows it
+    to remove. (The inequalities in the model too, by the active-set sweeps, gave the
+    paper's three walks to the bit: the same steps.) problem: the full problem (with its cost). Computed per variant, so a
+    step does not depend on the batch; a zero step where the factorisation fails.
+    """
+    s = settings
+    lsq = lsq or _LSQ(problem, s)
+    B = x.shape[0]
+    every = torch.ones(B, dtype=torch.bool, device=x.device)
+    with torch.no_grad():
+        _, r, _ = lsq.merit.violation_at(x, every)
+        rho = torch.full((B,), s.descent_rho, dtype=x.dtype, device=x.device)
+        Fu, Js = lsq.sparse_jacobian(problem, x, torch.zeros_like(r), rho, clamp=False)
+        nc = Fu.shape[1] - r.shape[1]
+        Ft = torch.cat([Fu[:, :nc], torch.zeros_like(r)], 1)    # the equalities held
+        always = lsq.always_active(Fu.shape[1])
+        steps = []
+        for b in range(B):
+            JtJ, g = lsq.masked_normal(Js[b], always, Ft[b])
+            D = damping_scale(JtJ.diagonal()[None], torch.zeros(1, dtype=x.dtype,
+                                                                device=x.device),
+                              "geometric")[0]
+            L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(s.descent_mu * D))
+            steps.append(-torch.cholesky_solve(g[:, None], L)[:, 0] if int(info) == 0
+                         else torch.zeros_like(g))
+        return torch.stack(steps)
+
+
 def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, evals, ii,
               h: float = 0.1):
     """v + a / 2 with the geodesic acceleration a of the LM step v (Transtrum and Sethna,
@@ -497,4 +538,4 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     return _result(problem, x, st, iters, evals, t_start, log)
 
 
-__all__ = ["damping_scale", "solve_batch_lm"]
+__all__ = ["cost_tangent_steps", "damping_scale", "solve_batch_lm"]

@@ -83,6 +83,23 @@ class SolverSettings:
     lm_geodesic: > 0 adds the geodesic acceleration to each LM trial step where its size
         relative to the step is at most this (Transtrum and Sethna's alpha, e.g. 0.75);
         0 (the default) leaves the step as it is.
+    descent_cycles: the descent phase (api.solve_phases) that follows the full phase, for
+        the variants that end it `converged`: at most this many cycles of one step along the
+        equality constraints' tangent space that lowers the cost (gauss_newton.py
+        `cost_tangent_steps`, constraint rows weighted by descent_rho, damping descent_mu)
+        and a feasibility solve from there (at most descent_restore_iter iterations); a
+        cycle is kept when it ends within every tolerance at a lower cost. A variant stops
+        when a kept cycle lowers its cost by less than descent_rtol (relative) or three
+        cycles in a row are not kept (each one quarters its step; a kept one doubles it, up
+        to the full step). 0: no
+        descent phase (the motion is the full phase's: feasible, not optimal). The
+        feasibility solve keeps the cost in its merit, divided by descent_restore_cost_scale
+        (1000 times lighter than in the full phase by default), so that among the nearby
+        feasible motions it lands on a cheap one, and stops at its first iterate within
+        every tolerance.
+    feasible_stop: a variant stops at its first iterate that meets every tolerance even
+        when the problem has a cost (the descent phase's feasibility solves); without a cost
+        it always does.
     """
 
     method: str = "al"
@@ -114,6 +131,13 @@ class SolverSettings:
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
     lm_geodesic: float = 0.0
+    descent_cycles: int = 8
+    descent_rtol: float = 0.01
+    descent_rho: float = 10.0
+    descent_mu: float = 1e-6
+    descent_restore_iter: int = 60
+    descent_restore_cost_scale: float = 1.0
+    feasible_stop: bool = False
 
     def __post_init__(self):
         if self.method not in ("al", "penalty"):
@@ -128,6 +152,14 @@ class SolverSettings:
                              + ", ".join(map(repr, LM_DAMPINGS)))
         if not self.lm_damping_switch > 0:
             raise ValueError(f"lm_damping_switch = {self.lm_damping_switch!r}: must be > 0")
+        if not (isinstance(self.descent_cycles, int) and self.descent_cycles >= 0):
+            raise ValueError(f"descent_cycles = {self.descent_cycles!r}: must be an integer >= 0"
+                             " (0: no descent phase)")
+        if not self.descent_restore_iter >= 1:
+            raise ValueError(f"descent_restore_iter = {self.descent_restore_iter!r}: must be >= 1")
+        for k in ("descent_rtol", "descent_rho", "descent_mu", "descent_restore_cost_scale"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"{k} = {getattr(self, k)!r}: must be > 0")
         if not self.lm_geodesic >= 0:
             raise ValueError(f"lm_geodesic = {self.lm_geodesic!r}: must be >= 0 (0: off)")
         if self.inner not in ("lm", "lbfgs"):
@@ -208,7 +240,8 @@ class _Merit:
         iterations that only shave the residuals further).
         """
         out = torch.zeros_like(mask)
-        if self.problem.settings.cost_weights or not bool(mask.any()):
+        if (self.problem.settings.cost_weights and not self.s.feasible_stop) \
+                or not bool(mask.any()):
             return out
         if r is None:
             v, _, ii = self.violation_at(x, mask)
