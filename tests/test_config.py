@@ -572,3 +572,35 @@ def test_solver_choices_follow_the_solver(tmp_path):
             cfg = load_config(_write(tmp_path, f"solver: {{{key}: {v}}}\n"))
             assert getattr(solver_settings(cfg), key) == v
 
+
+
+def test_every_solver_key_reaches_the_solver_with_the_solver_default(tmp_path):
+    # a key added to the config but not passed on (or with another default than the
+    # solver's) would be silently ignored
+    from dataclasses import fields
+
+    from torchgait.api import solver_settings
+    from torchgait.config import SolverSection
+    from torchgait.solve.penalty import SolverSettings
+
+    solver = {f.name for f in fields(SolverSettings)}
+    shared = [f.name for f in fields(SolverSection) if f.name in solver]
+    assert {"descent_cycles", "descent_rtol", "descent_restore_cost_scale"} <= set(shared)
+    default = solver_settings(load_config(_write(tmp_path, "name: d\n")))
+    for k in shared:
+        assert getattr(SolverSection(), k) == getattr(SolverSettings(), k), k
+        assert getattr(default, k) == getattr(SolverSettings(), k), k
+    changed = {"descent_cycles": 3, "descent_rtol": 0.2, "descent_rho": 100.0,
+               "descent_mu": 1.0e-4, "descent_restore_iter": 9,
+               "descent_restore_cost_scale": 0.1}
+    body = "".join(f"  {k}: {v}\n" for k, v in changed.items())
+    got = solver_settings(load_config(_write(tmp_path, "solver:\n" + body)))
+    for k, v in changed.items():
+        assert getattr(got, k) == v, k
+
+
+def test_descent_keys_are_validated(tmp_path):
+    with pytest.raises(ConfigError, match="solver.descent_cycles"):
+        load_config(_write(tmp_path, "solver: {descent_cycles: -1}\n"))
+    with pytest.raises(ConfigError, match="solver.descent_rtol"):
+        load_config(_write(tmp_path, "solver: {descent_rtol: 0}\n"))

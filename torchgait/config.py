@@ -16,7 +16,9 @@ dataclass field below. Sections and what they hold:
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
                     hinge), lm_jacobian (pointwise | colours | direct), lm_damping
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
-                    lm_geodesic (>= 0, 0 off), phases, penalty schedule, cost_scale, budgets, warm_start
+                    lm_geodesic (>= 0, 0 off), phases, descent_* (the descent phase;
+                    descent_cycles 0 turns it off), penalty schedule, cost_scale, budgets,
+                    warm_start
     output          rate_hz, usd (usda | usdc | none), plots, gif
     run             dtype, device, batch_size
     dataset         backend (local | ray), ray_address, ray_num_cpus, keep_shards:
@@ -225,6 +227,12 @@ class SolverSection:
     homotopy: tuple = ()
     polish_phase: bool = True
     polish_cost_rtol: float = 0.01
+    descent_cycles: int = 8
+    descent_rtol: float = 0.01
+    descent_rho: float = 10.0
+    descent_mu: float = 1.0e-6
+    descent_restore_iter: int = 60
+    descent_restore_cost_scale: float = 1.0
     rho_init: float = 10.0
     rho_growth: float = 4.0
     rho_max: float = 1.0e9
@@ -565,6 +573,12 @@ _SCHEMA: dict[str, Any] = {
         "homotopy": _inertia_scales,
         "polish_phase": _bool,
         "polish_cost_rtol": _num(ge=0),
+        "descent_cycles": _int(0),
+        "descent_rtol": _POSITIVE,
+        "descent_rho": _POSITIVE,
+        "descent_mu": _POSITIVE,
+        "descent_restore_iter": _int(1),
+        "descent_restore_cost_scale": _POSITIVE,
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),
         "rho_max": _POSITIVE,
