@@ -258,14 +258,18 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
 def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> None:
     """The descent phase (SolverSettings.descent_cycles), in place on the result.
 
-    The full phase stops at its first inner solve that meets every tolerance, with a merit
-    whose penalty of residuals already within tolerance outweighs the cost by orders of
-    magnitude (the level walk: 161.5 against 0.17), so it leaves the cost almost where the
-    feasibility phase put it. Each cycle here takes one step along the constraints' tangent
-    space that lowers the cost's Gauss-Newton model (`cost_tangent_steps`), scaled by the
-    variant's step fraction, and solves the feasibility problem from there; the result is
-    kept when it meets every tolerance at a lower cost. Nothing is lost: a variant's motion
-    only ever changes to a feasible one of lower cost, and it stays `converged`.
+    The full phase cannot lower the cost much from a feasible motion: its merit's penalty of
+    residuals already within tolerance outweighs the cost by orders of magnitude (the level
+    walk: 161.5 against 0.17), and the constraints are curved on the scale of their
+    tolerances, so any step that saves cost breaks them by more than the penalty allows (it
+    moved the level walk's cost by 1 %; docs/benchmark_notes.md). Each cycle here takes one
+    step along the equalities' tangent space that lowers the cost's Gauss-Newton model
+    (`cost_tangent_steps`), scaled by the variant's step fraction, and solves the
+    feasibility problem from there (the cost kept in its merit, much lighter, and stopping
+    at its first iterate within every tolerance); the result is kept when it meets every
+    tolerance at a lower cost. Nothing is lost: a variant's motion only ever changes to a
+    feasible one of lower cost, and it stays `converged`. The cycles' iterations and
+    evaluations (the step counts one of each) are added to the variant's.
     """
     from .solve.gauss_newton import _LSQ, cost_tangent_steps
 
@@ -283,9 +287,10 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> No
     restore = replace(s, max_iter=s.descent_restore_iter, max_evals=3 * s.descent_restore_iter,
                       cost_scale=s.descent_restore_cost_scale, feasible_stop=True)
     lsqs = {}
-    tagged = _tagged(progress, "descent")
     changed = False
+    rounds = 0
     while bool(todo.any()):
+        rounds += 1
         idx = todo.nonzero().flatten().tolist()
         sub = P.select(idx)
         key = tuple(idx)
@@ -297,7 +302,7 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> No
         big = dx.abs().max(-1, keepdim=True).values.clamp(min=1e-300)
         dx = dx * (s.max_step / big).clamp(max=1.0)
         a = alpha[idx][:, None].to(x.device)
-        rs = run(sub, x + a * dx, restore, progress=tagged)
+        rs = run(sub, x + a * dx, restore, progress=_tagged(progress, f"descent {rounds}"))
         with torch.no_grad():
             c_new = sub.weighted_cost(sub.evaluate(rs.x))
         for j, b in enumerate(idx):

@@ -96,7 +96,8 @@ class SolverSettings:
         feasibility solve keeps the cost in its merit, divided by descent_restore_cost_scale
         (1000 times lighter than in the full phase by default), so that among the nearby
         feasible motions it lands on a cheap one, and stops at its first iterate within
-        every tolerance.
+        every tolerance. With the descent phase on, the full phase runs only for the
+        variants that the feasibility phase left short of tolerance.
     feasible_stop: a variant stops at its first iterate that meets every tolerance even
         when the problem has a cost (the descent phase's feasibility solves); without a cost
         it always does.
