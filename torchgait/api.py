@@ -236,7 +236,8 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
                    progress=_tagged(progress, "feasibility"))
         done.append(feas)
         x0 = feas.x
-    if feas is not None and settings.descent_cycles > 0 and P.settings.cost_weights:
+    descent = settings.descent_cycles > 0 and _has_cost(P)
+    if feas is not None and descent:
         # the descent phase lowers the cost from the feasible motions; the full phase is
         # left to the variants the feasibility phase did not bring within tolerance
         res = _full_where_infeasible(P, feas, settings, run, progress)
@@ -250,9 +251,13 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
         _polish(P, res, settings, run, progress)
     if feas is not None:
         _keep_feasible(P, res, feas)
-    if settings.descent_cycles > 0 and P.settings.cost_weights:
+    if descent:
         _descent(P, res, settings, run, progress)
     return res
+
+
+def _has_cost(P: GaitProblem) -> bool:
+    return any(w != 0 for w in P.settings.cost_weights.values())
 
 
 def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> None:
@@ -274,13 +279,15 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> No
     from .solve.gauss_newton import _LSQ, cost_tangent_steps
 
     s = settings
-    todo = torch.tensor([st == "converged" for st in res.status], dtype=torch.bool)
-    if not bool(todo.any()):
-        return
     t0 = time.perf_counter()
     B = P.B
     with torch.no_grad():
         cost = P.weighted_cost(P.evaluate(res.x)).clone()
+    # a variant whose cost is already 0 has nothing to gain
+    todo = torch.tensor([st == "converged" and float(c) > 0
+                         for st, c in zip(res.status, cost, strict=True)], dtype=torch.bool)
+    if not bool(todo.any()):
+        return
     alpha = torch.ones(B, dtype=res.x.dtype)
     misses = torch.zeros(B, dtype=torch.long)
     cycles = torch.zeros(B, dtype=torch.long)

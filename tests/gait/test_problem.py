@@ -355,3 +355,13 @@ def test_worst_locations_name_the_instant_and_the_item_that_is_violated(skel):
     assert lim["stage"] == P.plan.stages[int(P.sample_stage[lim["sample"]])]
     assert lim["time"] == pytest.approx(float(ev.t[0, lim["sample"]]))
     assert where["duration"] == {"value": 0.0}
+
+
+@pytest.mark.parametrize("weights", [{}, {"utp": 0.0}])
+def test_weighted_cost_without_terms_is_a_zero_per_variant(skel, x_guess, weights):
+    # a feasibility problem (no cost term, or only zero weights) still has a (B,) cost,
+    # which the results and summaries index per variant
+    P = make_problem(skel, settings=ProblemSettings(segments_per_stage=2, samples_per_segment=1,
+                                                    cost_weights=weights))
+    c = P.weighted_cost(P.evaluate(x_guess))
+    assert torch.equal(c, torch.zeros(3, dtype=F64))

@@ -414,8 +414,9 @@ class GaitProblem:
                           tilt, wts, body)
 
     def weighted_cost(self, ev: Evaluation) -> torch.Tensor:
-        """(B,) the cost the solver minimises: sum of weighted terms."""
-        return sum(w * ev.cost[k] for k, w in self.settings.cost_weights.items() if w != 0)
+        """(B,) the cost the solver minimises: sum of weighted terms (zeros without any)."""
+        return sum((w * ev.cost[k] for k, w in self.settings.cost_weights.items() if w != 0),
+                   torch.zeros_like(ev.t[:, 0]))
 
     def violations(self, ev: Evaluation) -> dict:
         """{family: (B,) max violation in the family's unit} (positive part for inequalities)."""
