@@ -132,3 +132,28 @@ def test_descent_phase_lowers_the_cost_within_every_tolerance_and_batched_equals
     alone = solve_phases(P.select([1]), x0[1:], SolverSettings())     # the incline alone
     assert torch.equal(alone.x[0], on.x[1]) and alone.status[0] == on.status[1]
     assert int(alone.iterations[0]) == int(on.iterations[1])
+
+
+def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase():
+    """With the descent phase on, a variant that the feasibility phase converges skips the
+    full phase; should no descent cycle be kept (here: a restoration budget of one
+    iteration, which never gets back within tolerance), its cost would never have been
+    seen, so it gets the full phase after all, from the same feasible motion: the motion
+    and status of the pipeline without the descent phase, plus the cycles' iterations."""
+    import sys
+    from pathlib import Path
+
+    from torchgait.api import solve_phases
+    from torchgait.model import load_skeleton
+    from torchgait.solve.penalty import SolverSettings
+
+    sys.path.insert(0, str(Path(__file__).parent / "solve"))
+    from test_solver import small_problem
+
+    P = small_problem(load_skeleton())
+    x0 = initial_guess(P)
+    off = solve_phases(P, x0, SolverSettings(descent_cycles=0))
+    late = solve_phases(P, x0, SolverSettings(descent_restore_iter=1))
+    assert off.status == late.status == ["converged"]
+    assert torch.equal(late.x, off.x)
+    assert int(late.iterations[0]) > int(off.iterations[0])

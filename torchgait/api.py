@@ -210,10 +210,12 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
     polish (settings.polish_phase): the variants whose full phase stopped short of
         tolerance, without the cost, from where they stopped (see SolverSettings);
     descent (settings.descent_cycles): the variants that converged, cycles of a cost-lowering
-        step along the constraints and a feasibility solve (`_descent`).
+        step along the constraints and a feasibility solve (`_descent`); a variant that
+        skipped the full phase and keeps no cycle gets the full phase after all.
     The cost pulls a motion away from the constraints much less from a feasible start than
     from a guess. Iterations, evaluations and wall time of all phases are summed; the status
-    is the full phase's. A variant whose full phase ends worse than tolerance while its
+    is the full phase's, or, for a variant that skipped it, the feasibility phase's (its
+    rho is then the feasibility phase's and it has no multiplier updates). A variant whose full phase ends worse than tolerance while its
     feasibility phase had met it gets the feasible motion back (status `max_iter`: feasible,
     not optimal), so nothing the solver found is lost.
     """
@@ -237,10 +239,14 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
         done.append(feas)
         x0 = feas.x
     descent = settings.descent_cycles > 0 and _has_cost(P)
+    skipped = []
     if feas is not None and descent:
         # the descent phase lowers the cost from the feasible motions; the full phase is
         # left to the variants the feasibility phase did not bring within tolerance
-        res = _full_where_infeasible(P, feas, settings, run, progress)
+        res = _from_feasible(P, feas)
+        skipped = [b for b, st in enumerate(res.status) if st == "converged"]
+        _full_on(P, res, [b for b in range(P.B) if b not in skipped], settings, run,
+                 progress)
     else:
         res = run(P, x0, settings, progress=_tagged(progress, "full"))
     for r in done:
@@ -252,7 +258,15 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
     if feas is not None:
         _keep_feasible(P, res, feas)
     if descent:
-        _descent(P, res, settings, run, progress)
+        kept = _descent(P, res, settings, run, progress)
+        # a variant that skipped the full phase and kept no descent cycle has not seen its
+        # cost at all: it gets the full phase (and polish) as without the descent phase
+        late = [b for b in skipped if not kept[b] and res.status[b] == "converged"]
+        if late:
+            _full_on(P, res, late, settings, run, progress)
+            if settings.polish_phase:
+                _polish(P, res, settings, run, progress, only=late)
+            _keep_feasible(P, res, feas)
     return res
 
 
@@ -260,8 +274,9 @@ def _has_cost(P: GaitProblem) -> bool:
     return any(w != 0 for w in P.settings.cost_weights.values())
 
 
-def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> None:
-    """The descent phase (SolverSettings.descent_cycles), in place on the result.
+def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> torch.Tensor:
+    """The descent phase (SolverSettings.descent_cycles), in place on the result; returns
+    (B,) bool, the variants that kept at least one cycle.
 
     The full phase cannot lower the cost much from a feasible motion: its merit's penalty of
     residuals already within tolerance outweighs the cost by orders of magnitude (the level
@@ -281,17 +296,19 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> No
     s = settings
     t0 = time.perf_counter()
     B = P.B
-    with torch.no_grad():
-        cost = P.weighted_cost(P.evaluate(res.x)).clone()
+    cost = res.cost.clone()         # every phase before leaves res.cost at res.x
+    kept = torch.zeros(B, dtype=torch.bool)
     # a variant whose cost is already 0 has nothing to gain
     todo = torch.tensor([st == "converged" and float(c) > 0
                          for st, c in zip(res.status, cost, strict=True)], dtype=torch.bool)
     if not bool(todo.any()):
-        return
+        return kept
     alpha = torch.ones(B, dtype=res.x.dtype)
     misses = torch.zeros(B, dtype=torch.long)
     cycles = torch.zeros(B, dtype=torch.long)
-    restore = replace(s, max_iter=s.descent_restore_iter, max_evals=3 * s.descent_restore_iter,
+    k = 1 if s.inner == "lm" else 10        # L-BFGS needs about 10x the LM's iterations
+    restore = replace(s, max_iter=k * s.descent_restore_iter,
+                      max_evals=3 * k * s.descent_restore_iter,
                       cost_scale=s.descent_restore_cost_scale, feasible_stop=True)
     lsqs = {}
     changed = False
@@ -310,8 +327,7 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> No
         dx = dx * (s.max_step / big).clamp(max=1.0)
         a = alpha[idx][:, None].to(x.device)
         rs = run(sub, x + a * dx, restore, progress=_tagged(progress, f"descent {rounds}"))
-        with torch.no_grad():
-            c_new = sub.weighted_cost(sub.evaluate(rs.x))
+        c_new = rs.cost                     # the cost at rs.x (the restoration keeps it)
         for j, b in enumerate(idx):
             res.iterations[b] += rs.iterations[j] + 1
             res.evaluations[b] += rs.evaluations[j] + 1
@@ -320,10 +336,10 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> No
             if rs.status[j] == "converged" and math.isfinite(cn) and cn < cb:
                 res.x[b] = rs.x[j]
                 cost[b] = cn
-                changed = True
+                changed = kept[b] = True
                 alpha[b] = min(1.0, 2 * float(alpha[b]))
                 misses[b] = 0
-                if cb - cn < s.descent_rtol * cb:
+                if cb - cn < s.descent_rtol * cb or cn <= 0:
                     todo[b] = False
             else:
                 alpha[b] = alpha[b] / 4
@@ -335,34 +351,44 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> No
     res.wall_time += time.perf_counter() - t0
     if changed:
         _refresh(P, res)
+    return kept
 
 
-def _full_where_infeasible(P: GaitProblem, feas, settings: SolverSettings, run, progress):
-    """The full phase's result (B variants) when it runs only where the feasibility phase's
-    result feas did not converge: the others keep their feasible motion, `converged`, with
-    no full-phase iterations (feas's are added by the caller)."""
-    B = P.B
-    zeros = torch.zeros(B, dtype=torch.long, device=feas.x.device)
+def _from_feasible(P: GaitProblem, feas):
+    """A result (B variants) that holds the feasibility phase's motions and statuses, with no
+    iterations of its own (feas's are added by the caller) and the full problem's cost."""
+    zeros = torch.zeros(P.B, dtype=torch.long, device=feas.x.device)
     res = SolveResult(feas.x.clone(), list(feas.status), zeros.clone(), zeros.clone(),
                       zeros.clone(), feas.rho.clone(), {}, feas.cost, 0.0)
-    todo = [b for b, st in enumerate(feas.status) if st != "converged"]
-    if todo:
-        sub = run(P.select(todo), feas.x[todo], settings, progress=_tagged(progress, "full"))
-        for j, b in enumerate(todo):
-            res.x[b] = sub.x[j]
-            res.status[b] = sub.status[j]
-            res.iterations[b] = sub.iterations[j]
-            res.evaluations[b] = sub.evaluations[j]
-            res.outer[b] = sub.outer[j]
-            res.rho[b] = sub.rho[j]
-        res.wall_time, res.log = sub.wall_time, sub.log
     _refresh(P, res)
     return res
 
 
-def _polish(P: GaitProblem, res, settings: SolverSettings, run, progress) -> None:
-    """The polish phase (SolverSettings.polish_phase), in place on the full phase's result."""
-    todo = [b for b, st in enumerate(res.status) if st in ("max_iter", "infeasible")]
+def _full_on(P: GaitProblem, res, todo: list, settings: SolverSettings, run, progress) -> None:
+    """The full phase for the variants todo, from their motions in res, in place: their
+    motion, status, multiplier updates and weight become the full phase's, and its
+    iterations and evaluations are added to theirs."""
+    if not todo:
+        return
+    sub = run(P.select(todo), res.x[todo], settings, progress=_tagged(progress, "full"))
+    for j, b in enumerate(todo):
+        res.x[b] = sub.x[j]
+        res.status[b] = sub.status[j]
+        res.iterations[b] += sub.iterations[j]
+        res.evaluations[b] += sub.evaluations[j]
+        res.outer[b] = sub.outer[j]
+        res.rho[b] = sub.rho[j]
+    res.wall_time += sub.wall_time
+    res.log = res.log + sub.log
+    _refresh(P, res)
+
+
+def _polish(P: GaitProblem, res, settings: SolverSettings, run, progress,
+            only: list | None = None) -> None:
+    """The polish phase (SolverSettings.polish_phase), in place on the full phase's result
+    (only: the variants to consider; all by default)."""
+    todo = [b for b, st in enumerate(res.status) if st in ("max_iter", "infeasible")
+            and (only is None or b in only)]
     if not todo:
         return
     sub = P.select(todo)

@@ -83,8 +83,9 @@ class SolverSettings:
     lm_geodesic: > 0 adds the geodesic acceleration to each LM trial step where its size
         relative to the step is at most this (Transtrum and Sethna's alpha, e.g. 0.75);
         0 (the default) leaves the step as it is.
-    descent_cycles: the descent phase (api.solve_phases) that follows the full phase, for
-        the variants that end it `converged`: at most this many cycles of one step along the
+    descent_cycles: the descent phase (api.solve_phases), after the other phases, for the
+        variants that are `converged` (not for those that the polish or the feasibility
+        phase's motion labels `max_iter`): at most this many cycles of one step along the
         equality constraints' tangent space that lowers the cost (gauss_newton.py
         `cost_tangent_steps`, constraint rows weighted by descent_rho, damping descent_mu)
         and a feasibility solve from there (at most descent_restore_iter iterations); a
@@ -97,7 +98,9 @@ class SolverSettings:
         (1000 times lighter than in the full phase by default), so that among the nearby
         feasible motions it lands on a cheap one, and stops at its first iterate within
         every tolerance. With the descent phase on, the full phase runs only for the
-        variants that the feasibility phase left short of tolerance.
+        variants that the feasibility phase left short of tolerance, and for those that
+        keep no descent cycle (their cost has not been seen otherwise). The restoration's
+        budget is ten times larger with the L-BFGS inner solver.
     feasible_stop: a variant stops at its first iterate that meets every tolerance even
         when the problem has a cost (the descent phase's feasibility solves); without a cost
         it always does.
