@@ -103,23 +103,29 @@ def test_polish_phase_runs_the_real_solver_on_the_stopped_variants_only():
     assert all(torch.equal(v[k], res.violation[k]) for k in v)
 
 
+def _small_problem(*args, **kw):
+    """tests/solve/test_solver.py's one-step walk (`small_problem`), loaded from its file."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "_solver_tests", Path(__file__).parent / "solve" / "test_solver.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.small_problem(*args, **kw)
+
+
 def test_descent_phase_lowers_the_cost_within_every_tolerance_and_batched_equals_alone():
     """The descent phase after the feasibility phase: on a one-step walk (three segments per
     stage) on the level and the 0.15 incline it lowers each variant's cost at least
     fivefold (1.5e-3 -> 3.9e-9 and 4.1e-4 -> 6.1e-5 when written), keeps every family
     within tolerance and the status `converged`, and solves each variant as it would alone."""
-    import sys
-    from pathlib import Path
-
     from torchgait.api import solve_phases
     from torchgait.gait.problem import ProblemSettings
     from torchgait.model import load_skeleton
     from torchgait.solve.penalty import SolverSettings
 
-    sys.path.insert(0, str(Path(__file__).parent / "solve"))
-    from test_solver import small_problem
-
-    P = small_problem(load_skeleton(), slopes=(0.0, 0.15),
+    P = _small_problem(load_skeleton(), slopes=(0.0, 0.15),
                       settings=ProblemSettings(segments_per_stage=3, samples_per_segment=1))
     x0 = initial_guess(P)
     off = solve_phases(P, x0, SolverSettings(descent_cycles=0))
@@ -140,17 +146,11 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase():
     iteration, which never gets back within tolerance), its cost would never have been
     seen, so it gets the full phase after all, from the same feasible motion: the motion
     and status of the pipeline without the descent phase, plus the cycles' iterations."""
-    import sys
-    from pathlib import Path
-
     from torchgait.api import solve_phases
     from torchgait.model import load_skeleton
     from torchgait.solve.penalty import SolverSettings
 
-    sys.path.insert(0, str(Path(__file__).parent / "solve"))
-    from test_solver import small_problem
-
-    P = small_problem(load_skeleton())
+    P = _small_problem(load_skeleton())
     x0 = initial_guess(P)
     off = solve_phases(P, x0, SolverSettings(descent_cycles=0))
     late = solve_phases(P, x0, SolverSettings(descent_restore_iter=1))
