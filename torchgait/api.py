@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import torch
@@ -49,21 +49,14 @@ def problem_settings(cfg: RunConfig) -> ProblemSettings:
 
 
 def solver_settings(cfg: RunConfig) -> SolverSettings:
+    """The solver's settings from the config's `solver:` section: every key the two share
+    (the config's defaults are the solver's; tests/test_config.py checks both), so that a
+    key added to both cannot be left behind here. warm_start is the API's, not the solver's."""
     s = cfg.solver
-    return SolverSettings(method=s.method, inner=s.inner, lm_step=s.lm_step,
-                          lm_jacobian=s.lm_jacobian, lm_geodesic=s.lm_geodesic,
-                          lm_damping=s.lm_damping, lm_damping_switch=s.lm_damping_switch,
-                          kinematic_phase=s.kinematic_phase,
-                          feasibility_phase=s.feasibility_phase, homotopy=tuple(s.homotopy),
-                          polish_phase=s.polish_phase, polish_cost_rtol=s.polish_cost_rtol,
-                          descent_cycles=s.descent_cycles, descent_rtol=s.descent_rtol,
-                          descent_rho=s.descent_rho, descent_mu=s.descent_mu,
-                          descent_restore_iter=s.descent_restore_iter,
-                          descent_restore_cost_scale=s.descent_restore_cost_scale,
-                          rho_init=s.rho_init, rho_growth=s.rho_growth,
-                          rho_max=s.rho_max, cost_scale=s.cost_scale,
-                          max_outer=s.max_outer, max_inner=s.max_inner,
-                          max_iter=s.max_iter, max_evals=s.max_evals, history=s.history)
+    keys = {f.name for f in fields(SolverSettings)}
+    kw = {f.name: getattr(s, f.name) for f in fields(s) if f.name in keys}
+    kw["homotopy"] = tuple(kw["homotopy"])
+    return SolverSettings(**kw)
 
 
 def build_problem(variants: list[Variant], *, device=None, dtype=None) -> GaitProblem:
@@ -291,7 +284,7 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
     feasible one of lower cost, and it stays `converged`. The cycles' iterations and
     evaluations (the step counts one of each) are added to the variant's.
     """
-    from .solve.gauss_newton import _LSQ, cost_tangent_steps
+    from .solve.gauss_newton import cost_tangent_steps
 
     s = settings
     t0 = time.perf_counter()
@@ -310,19 +303,14 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
     restore = replace(s, max_iter=k * s.descent_restore_iter,
                       max_evals=3 * k * s.descent_restore_iter,
                       cost_scale=s.descent_restore_cost_scale, feasible_stop=True)
-    lsqs = {}
     changed = False
     rounds = 0
     while bool(todo.any()):
         rounds += 1
         idx = todo.nonzero().flatten().tolist()
         sub = P.select(idx)
-        key = tuple(idx)
-        if key not in lsqs:
-            lsqs.clear()
-            lsqs[key] = _LSQ(sub, s)
         x = res.x[idx]
-        dx = cost_tangent_steps(sub, x, s, lsqs[key])
+        dx = cost_tangent_steps(sub, x, s)      # the pattern and colouring are cached
         big = dx.abs().max(-1, keepdim=True).values.clamp(min=1e-300)
         dx = dx * (s.max_step / big).clamp(max=1.0)
         a = alpha[idx][:, None].to(x.device)
