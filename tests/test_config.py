@@ -180,6 +180,7 @@ BAD = {
                              "must be one of 'pointwise', 'colours', 'direct'"]),
     "negative geodesic": ({"solver": {"lm_geodesic": -0.5}},
                           ["solver.lm_geodesic = -0.5", ">= 0"]),
+    "jacobian reuse 1": ({"solver": {"lm_reuse": 1}}, ["solver.lm_reuse = 1", ">= 0 and < 1"]),
     "unknown damping": ({"solver": {"lm_damping": "levenberg"}},
                         ["solver.lm_damping = 'levenberg'", "adaptive", "marquardt"]),
     "zero damping switch": ({"solver": {"lm_damping_switch": 0}},

@@ -16,7 +16,7 @@ dataclass field below. Sections and what they hold:
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
                     hinge), lm_jacobian (pointwise | colours | direct), lm_damping
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
-                    lm_geodesic (>= 0, 0 off), phases, descent_* (the descent phase;
+                    lm_geodesic (>= 0, 0 off), lm_reuse (0 <= . < 1, 0 off), phases, descent_* (the descent phase;
                     descent_cycles 0 turns it off), penalty schedule, cost_scale, budgets,
                     warm_start
     output          rate_hz, usd (usda | usdc | none), plots, gif
@@ -222,6 +222,7 @@ class SolverSection:
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
     lm_geodesic: float = 0.0
+    lm_reuse: float = 0.0
     kinematic_phase: bool = False
     feasibility_phase: bool = True
     homotopy: tuple = ()
@@ -568,6 +569,7 @@ _SCHEMA: dict[str, Any] = {
         "lm_damping": _choice("adaptive", "marquardt", "geometric"),
         "lm_damping_switch": _POSITIVE,
         "lm_geodesic": _num(ge=0),
+        "lm_reuse": _num(ge=0, lt=1),
         "kinematic_phase": _bool,
         "feasibility_phase": _bool,
         "homotopy": _inertia_scales,

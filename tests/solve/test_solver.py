@@ -133,6 +133,33 @@ def test_nan_in_one_variant_leaves_others_identical(skel, inner):
         assert res.status[b] == ref.status[b]
 
 
+def test_jacobian_reuse_takes_chord_steps_converges_and_batched_equals_alone(skel, monkeypatch):
+    # lm_reuse: an iteration after a strong decrease takes its step with the last Jacobian
+    P = small_problem(skel, slopes=(0.0, 0.15), settings=KIN)
+    x0 = initial_guess(P)
+    formed = []                 # variant-Jacobians formed, call by call
+    sparse_jacobian = _LSQ.sparse_jacobian
+
+    def counting(self, sub, x, *a, **k):
+        formed.append(x.shape[0])
+        return sparse_jacobian(self, sub, x, *a, **k)
+
+    monkeypatch.setattr(_LSQ, "sparse_jacobian", counting)
+    s = SolverSettings(max_evals=80, max_inner=10, lm_reuse=0.5)
+    ref = solve_batch_lm(P, x0, replace(s, lm_reuse=0.0))
+    assert sum(formed) == int(ref.iterations.sum())     # off: one Jacobian per iteration
+    formed.clear()
+    both = solve_batch_lm(P, x0, s)
+    assert sum(formed) < int(both.iterations.sum())     # on: some iterations reuse one
+    assert both.status == ["converged", "converged"]
+    v, _, _ = _Merit(P, s).violation_at(both.x, torch.ones(2, dtype=torch.bool))
+    assert float(v.max()) <= 1.0                        # every tolerance, as without reuse
+    for b in range(2):
+        alone = solve_batch_lm(P.select([b]), x0[b:b + 1], s)
+        assert both.iterations[b] == alone.iterations[0]
+        assert (both.x[b] - alone.x[0]).abs().max() < 1e-6
+
+
 def test_impossible_plan_is_not_converged(skel):
     # the left toe must travel 10 m in one swing within the joint limits: never feasible
     P = small_problem(skel, x_final=(10.0, 0, 0))
@@ -157,6 +184,8 @@ def test_settings_are_validated():
         SolverSettings(lm_damping="levenberg")
     with pytest.raises(ValueError, match="lm_damping_switch = 0.0: must be > 0"):
         SolverSettings(lm_damping_switch=0.0)
+    with pytest.raises(ValueError, match=r"lm_reuse = 1.0: must be in \[0, 1\)"):
+        SolverSettings(lm_reuse=1.0)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

@@ -454,17 +454,30 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     lam_eff = lambda: st.lam if s.method == "al" else torch.zeros_like(st.lam)  # noqa: E731
     active_set = s.lm_step == "active_set"
     sweeps = s.active_set_sweeps if active_set else 1
+    # Jacobian reuse (s.lm_reuse): per variant, its last Jacobian (sparse and CSR), the
+    # unclamped rows at its iterate, and whether the next iteration takes a chord step with
+    # that Jacobian instead of forming a new one
+    reuse = torch.zeros(B, dtype=torch.bool, device=x0.device)
+    kept_J: list = [None] * B
     while bool(running.any()):
         idx = tuple(int(i) for i in running.nonzero().flatten())
         ii = torch.tensor(idx, device=x0.device)
         sub = merit.sub(idx)
+        chord = reuse[ii].clone()       # (len(idx),) this iteration reuses the Jacobian
         with torch.no_grad():
             # the active-set model linearises every inequality (unclamped rows), the plain
             # one only the rows violated now (clamped rows, all of them in the model); the
             # normal equations per variant, not as one batched matmul: BLAS picks kernels by
             # batch size, and a variant's step must not depend on which others are running
-            Fu, Js = lsq.sparse_jacobian(sub, x[ii], lam_eff()[ii], st.rho[ii],
-                                         clamp=not active_set)
+            fresh = tuple(b for b, c in zip(idx, chord.tolist(), strict=True) if not c)
+            if fresh:
+                fi = torch.tensor(fresh, device=x0.device)
+                Fu_f, Js_f = lsq.sparse_jacobian(merit.sub(fresh), x[fi], lam_eff()[fi],
+                                                 st.rho[fi], clamp=not active_set)
+                for j, b in enumerate(fresh):
+                    kept_J[b] = [Js_f[j], None, Fu_f[j]]
+            Fu = torch.stack([kept_J[b][2] for b in idx])
+            Js = [kept_J[b][0] for b in idx]
             always = (lsq.always_active(Fu.shape[1]) if active_set
                       else torch.ones(Fu.shape[1], dtype=torch.bool, device=x0.device))
             act = always | (Fu > 0)
@@ -473,17 +486,22 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             JtJ = torch.stack([a for a, _ in normal])
             g = torch.stack([b for _, b in normal])
             g = g[..., None]
-        evals[ii] += 1
+        evals[ii] += (~chord).long()
         f0 = (F * F).sum(-1)
         D = damping_scale(JtJ.diagonal(dim1=1, dim2=2), vcur[ii], s.lm_damping,
                           s.lm_damping_switch)
-        Jcsr = [J.to_sparse_csr() for J in Js]      # for the sweeps' products J dx
+        for b in idx:                   # CSR for the sweeps' products J dx
+            if kept_J[b][1] is None:
+                kept_J[b][1] = kept_J[b][0].to_sparse_csr()
+        Jcsr = [kept_J[b][1] for b in idx]
         accepted = torch.zeros(len(idx), dtype=torch.bool, device=x0.device)
         step_small = torch.zeros_like(accepted)
+        gave_up = torch.zeros_like(accepted)    # a chord step that failed its one trial
         x_new, f_new, m = x[ii].clone(), f0.clone(), mu[ii].clone()
         r_new = None        # (len(idx), R) constraint residuals at each variant's accepted step
+        Fu_new = None       # (len(idx), M) unclamped rows there (for a chord step after it)
         for _ in range(16):
-            todo = ~accepted
+            todo = ~accepted & ~gave_up
             if not bool(todo.any()):
                 break
             # one sweep of the active-set iteration is the plain Gauss-Newton step
@@ -499,16 +517,35 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             dx = dx * (s.max_step / big.clamp(min=s.max_step))
             xt = x[ii] + dx
             with torch.no_grad():
-                Ft, rt = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii], raw=True)
+                if s.lm_reuse > 0:
+                    # the unclamped rows too, for a chord step from this point; clamped
+                    # as `residual` clamps them (an unclamped row times 0 or 1)
+                    Fut, rt = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii],
+                                           clamp=not active_set, raw=True)
+                    Ft = Fut * (always | (Fut > 0)) if active_set else Fut
+                else:
+                    Ft, rt = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii], raw=True)
             evals[ii] += todo.long()
             ft = (Ft * Ft).sum(-1)
             ok = todo & torch.isfinite(ft) & (ft < f0)
             x_new = torch.where(ok[:, None], xt, x_new)
             r_new = rt if r_new is None else torch.where(ok[:, None], rt, r_new)
+            if s.lm_reuse > 0:
+                Fu_new = Fut if Fu_new is None else torch.where(ok[:, None], Fut, Fu_new)
             f_new = torch.where(ok, ft, f_new)
             step_small |= ok & (dx.abs().max(-1).values < 1e-12)
             accepted |= ok
-            m = torch.where(ok, (m / 3).clamp(min=1e-9), torch.where(todo, m * 4, m))
+            # a chord step gets one trial at the damping it has: if it fails, the next
+            # iteration forms a new Jacobian (the damping is the Jacobian's business)
+            gave_up |= todo & chord & ~ok
+            m = torch.where(ok, (m / 3).clamp(min=1e-9),
+                            torch.where(todo & ~chord, m * 4, m))
+        if s.lm_reuse > 0:
+            nxt = accepted & (f_new <= s.lm_reuse * f0)
+            reuse[ii] = nxt
+            for j, b in enumerate(idx):
+                if bool(nxt[j]):
+                    kept_J[b][2] = Fu_new[j]
         mu[ii] = m
         x[ii] = x_new
         vcur[ii] = torch.where(accepted, merit.normalized_violation(r_new), vcur[ii])
@@ -531,6 +568,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         if bool((done | budget).any()):
             changed = st.update(merit, x, done | budget, done, budget, s)
             inner[changed] = 0
+            reuse[changed] = False      # the multipliers or the weight changed F and J
         entry = st.log_entry(iters, evals)
         log.append(entry)
         if progress is not None:

@@ -83,6 +83,12 @@ class SolverSettings:
     lm_geodesic: > 0 adds the geodesic acceleration to each LM trial step where its size
         relative to the step is at most this (Transtrum and Sethna's alpha, e.g. 0.75);
         0 (the default) leaves the step as it is.
+    lm_reuse: Jacobian reuse (a chord step): a variant whose accepted LM step brought its
+        sum of squares to at most this fraction of its value takes its next step with the
+        same Jacobian (only its normal equations re-formed at the new residuals), one trial
+        at its present damping; a chord step that does not lower the sum of squares, or an
+        update of the multipliers or the weight, brings a new Jacobian. 0 (off) forms one
+        at every iteration; must be < 1.
     descent_cycles: the descent phase (api.solve_phases), after the other phases, for the
         variants that are `converged` (not for those that the polish or the feasibility
         phase's motion labels `max_iter`): at most this many cycles of one step along the
@@ -135,6 +141,7 @@ class SolverSettings:
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
     lm_geodesic: float = 0.0
+    lm_reuse: float = 0.0
     descent_cycles: int = 8
     descent_rtol: float = 0.01
     descent_rho: float = 10.0
@@ -166,6 +173,8 @@ class SolverSettings:
                 raise ValueError(f"{k} = {getattr(self, k)!r}: must be > 0")
         if not self.lm_geodesic >= 0:
             raise ValueError(f"lm_geodesic = {self.lm_geodesic!r}: must be >= 0 (0: off)")
+        if not 0 <= self.lm_reuse < 1:
+            raise ValueError(f"lm_reuse = {self.lm_reuse!r}: must be in [0, 1) (0: off)")
         if self.inner not in ("lm", "lbfgs"):
             raise ValueError(f"inner = {self.inner!r}: allowed 'lm' or 'lbfgs'")
         if not all(0.0 <= h < 1.0 for h in self.homotopy):
