@@ -248,6 +248,14 @@ def test_colored_jacobian_equals_dense(skel, mode, inertia):
         Jd = torch.autograd.functional.jacobian(f, x[b], vectorize=True, strategy="forward-mode")
         torch.testing.assert_close(J[b], Jd, rtol=1e-9, atol=1e-9 * float(Jd.abs().max()))
         torch.testing.assert_close(F[b], f(x[b]))
+    # the sparse form: built as coalesced, and it is (the solver's sparse products rely on it)
+    _, Js = lsq.sparse_jacobian(P, x, lam, rho)
+    for b in range(2):
+        C = torch.sparse_coo_tensor(Js[b].indices(), Js[b].values(), Js[b].shape,
+                                    check_invariants=True).coalesce()
+        assert torch.equal(Js[b].indices(), C.indices())
+        assert torch.equal(Js[b].values(), C.values())
+        assert torch.equal(Js[b].to_dense(), J[b])
 
 
 @pytest.mark.parametrize("mode", ["pointwise", "colours", "direct"])

@@ -198,8 +198,10 @@ class _LSQ:
         vals = Jc[self.colors[c], :, r]                          # (nnz, B)
         M, n = self.pattern.shape
         idx = torch.stack([r, c])
-        return F, [torch.sparse_coo_tensor(idx, vals[:, b], (M, n),
-                                           check_invariants=False).coalesce()
+        # (r, c) come from nonzero() of the pattern, sorted row-major without repeats: the
+        # tensor is coalesced as built (coalescing would sort the 82k entries again)
+        return F, [torch.sparse_coo_tensor(idx, vals[:, b].contiguous(), (M, n),
+                                           check_invariants=False, is_coalesced=True)
                    for b in range(x.shape[0])]
 
     @staticmethod
