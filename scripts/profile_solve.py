@@ -18,7 +18,8 @@ Prints a summary and writes it as JSON (--out).
 With --solve CONFIG, instead: one whole solve of CONFIG's variants (the default phases
 and the LM solver, as `torchgait solve` runs it), its wall time split by timers around the
 pieces of solve/gauss_newton.py (the Jacobian, the normal equations, the active-set steps
-and their Cholesky factorisations, the trial residuals), with call counts.
+and their Cholesky factorisations, the trial residuals), with call counts, and by phase
+(kinematic, feasibility, full, polish, each descent round): iterations and seconds.
 
 With --jacobian-batches B1,B2,..., instead: for the level walk tiled into each B, the
 median time of one evaluation and of one LM Jacobian (the coloured forward-mode sparse
@@ -255,6 +256,18 @@ def time_solve(config: str) -> dict:
                 inside.pop()
         return wrapped
 
+    # per phase (the progress entries' tags): iterations and the wall time up to each
+    # iteration's report since the one before it
+    phases: dict = {}
+    last = [time.perf_counter()]
+
+    def on_iteration(entry):
+        now = time.perf_counter()
+        ph = phases.setdefault(entry.get("phase", "?"), dict(iterations=0, s=0.0))
+        ph["iterations"] += 1
+        ph["s"] += now - last[0]
+        last[0] = now
+
     pieces = [(gn._LSQ, "sparse_jacobian", "jacobian (pattern included)", False),
               (gn._LSQ, "_pattern", "  of it: structural pattern", False),
               (gn._LSQ, "masked_normal", "normal equations", True),
@@ -267,13 +280,13 @@ def time_solve(config: str) -> dict:
             fn = timed(getattr(obj, name), label)
             setattr(obj, name, staticmethod(fn) if static else fn)
         t0 = time.perf_counter()
-        sol = solve(load_config(config))
+        sol = solve(load_config(config), progress=on_iteration)
         wall = time.perf_counter() - t0
     finally:
         for obj, name, orig in saved:
             setattr(obj, name, orig)
     R = sol.result
-    out = dict(config=config, wall_s=wall, status=list(R.status),
+    out = dict(config=config, wall_s=wall, status=list(R.status), phases=phases,
                iterations=R.iterations.tolist(), evaluations=R.evaluations.tolist(),
                pieces={lb: dict(s=secs[lb], calls=calls[lb]) for _, _, lb, _ in pieces
                        if lb in secs})
@@ -281,6 +294,11 @@ def time_solve(config: str) -> dict:
           f"evaluations {out['evaluations']}")
     for k, v in out["pieces"].items():
         print(f"  {k:32s} {v['s']:8.2f} s {100 * v['s'] / wall:5.1f} %  {v['calls']:6d} calls")
+    print("  by phase (the first iteration's time includes the process's first Jacobian:")
+    print("  its colouring, its sparsity pattern and torch's lazy imports)")
+    for k, v in phases.items():
+        print(f"  {k:32s} {v['s']:8.2f} s {100 * v['s'] / wall:5.1f} %  "
+              f"{v['iterations']:6d} iterations")
     return out
 
 

@@ -22,3 +22,28 @@ def test_jacobian_timing_mode_writes_per_gait_times(load_script, tmp_path, capsy
             assert r[k] > 0, k
         assert abs(r["jacobian_per_gait_float64_s"] * r["batch"] - r["jacobian_float64_s"]) < 1e-12
     assert "per gait" in capsys.readouterr().out
+
+
+def test_solve_timing_mode_splits_the_wall_time_by_piece_and_phase(load_script, tmp_path,
+                                                                   capsys):
+    mod = load_script("profile_solve")
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(
+        "name: tiny\n"
+        "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
+        "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
+        "solver: {max_evals: 6, max_inner: 3, max_iter: 6, descent_cycles: 1}\n")
+    threads = torch.get_num_threads()
+    try:
+        out = mod.time_solve(str(cfg))
+    finally:
+        torch.set_num_threads(threads)
+    assert out["wall_s"] > 0
+    assert out["pieces"]["jacobian (pattern included)"]["calls"] >= 1
+    ph = out["phases"]
+    assert "feasibility" in ph
+    # one variant: each of its LM iterations is reported once, in its phase (the descent
+    # counts one more per cycle for its step, which is not an LM iteration)
+    assert 1 <= sum(v["iterations"] for v in ph.values()) <= int(out["iterations"][0])
+    assert 0 < sum(v["s"] for v in ph.values()) <= out["wall_s"]
+    assert "by phase" in capsys.readouterr().out
