@@ -365,3 +365,31 @@ def test_weighted_cost_without_terms_is_a_zero_per_variant(skel, x_guess, weight
                                                     cost_weights=weights))
     c = P.weighted_cost(P.evaluate(x_guess))
     assert torch.equal(c, torch.zeros(3, dtype=F64))
+
+
+def test_to_keeps_the_problem_and_the_meaning_of_a_design_vector(skel, problem, x_guess):
+    P32 = problem.to(dtype=torch.float32)
+    assert P32.skel.dtype == torch.float32 and P32.gravity.dtype == torch.float32
+    assert torch.equal(P32.lever, problem.lever.to(torch.float32))
+    back = P32.to(dtype=F64)
+    assert torch.equal(back.lever, problem.lever.to(torch.float32).double())
+    ev, ev32 = problem.evaluate(x_guess), P32.evaluate(x_guess.float())
+    for k, r in ev.residuals.items():
+        assert ev32.residuals[k].dtype == torch.float32
+        assert float((ev32.residuals[k].double() - r).abs().max()) <= 1e-3 * max(
+            1.0, float(r.abs().max())), k
+
+
+def test_float32_guess_is_the_float64_guess_rounded(skel):
+    # the guess's least-squares fits are ill-conditioned: computed in float32 the paper's
+    # level walk's guess came out up to 3.1 (scaled units) from the float64 one
+    bodies = scale_skeleton(skel, [Anthropometry(stature=h) for h in (1.55, 1.95)])
+    P = GaitProblem(bodies, make_plan(walk_stages(3)), slope_gravity([0.0, 0.3], dtype=F64),
+                    x_init=[-0.5, 0.0, 0.0], x_final=[0.5, 0.0, 0.0], mu=0.45, d_min=0.1,
+                    y_max=0.01, settings=ProblemSettings(segments_per_stage=6))
+    x64 = initial_guess(P)
+    x32 = initial_guess(P.to(dtype=torch.float32))
+    assert x32.dtype == torch.float32
+    # the float32 problem's data rounded once, the guess built from it in float64
+    err = (x32.double() - x64).abs() / (1 + x64.abs())
+    assert float(err.max()) <= 1e-5

@@ -160,6 +160,27 @@ def test_jacobian_reuse_takes_chord_steps_converges_and_batched_equals_alone(ske
         assert (both.x[b] - alone.x[0]).abs().max() < 1e-6
 
 
+def test_lm_in_float32_factorises_in_float64_and_reaches_the_tolerances(skel, monkeypatch):
+    # the residuals and the Jacobian in float32, the normal equations and their Cholesky
+    # factors in float64 (J^T J squares J's condition number)
+    P = small_problem(skel.to(dtype=torch.float32), slopes=(0.0, 0.15), settings=KIN)
+    x0 = initial_guess(P)
+    assert x0.dtype == torch.float32
+    seen = []
+    cholesky_ex = torch.linalg.cholesky_ex
+
+    def recording(A, *a, **k):
+        seen.append(A.dtype)
+        return cholesky_ex(A, *a, **k)
+
+    monkeypatch.setattr(torch.linalg, "cholesky_ex", recording)
+    res = solve_batch_lm(P, x0, SolverSettings(max_evals=80, max_inner=10))
+    assert seen and set(seen) == {torch.float64}
+    assert res.x.dtype == torch.float32 and res.status == ["converged", "converged"]
+    v, _, _ = _Merit(P, SolverSettings()).violation_at(res.x, torch.ones(2, dtype=torch.bool))
+    assert float(v.max()) <= 1.0
+
+
 def test_impossible_plan_is_not_converged(skel):
     # the left toe must travel 10 m in one swing within the joint limits: never feasible
     P = small_problem(skel, x_final=(10.0, 0, 0))

@@ -80,15 +80,22 @@ def initial_guess(problem: GaitProblem, ds_duration: float = 0.4, ss_duration: f
             the feet's middle (inside the BOS) by the COM offset that an upright body has
             there, so that the COM stays between the feet.
     """
+    kw = dict(ds_duration=ds_duration, ss_duration=ss_duration, lift=lift,
+              heel_pitch=heel_pitch, fit_samples=fit_samples, arm_swing=arm_swing,
+              balance=balance, balance_passes=balance_passes,
+              pelvis_smoothing=pelvis_smoothing, lean=lean)
+    if problem.skel.dtype != torch.float64:
+        # built in float64 and rounded once: the least-squares fits below are ill-conditioned
+        # enough that in float32 the level walk's guess came out up to 3.1 (scaled units)
+        # from the float64 one, 100 times further from feasibility (worst violation 9.2e5
+        # against 9.2e3 tolerances), and the solve never recovered
+        wide = initial_guess(problem.to(dtype=torch.float64), **kw)
+        return wide.to(problem.skel.dtype)
     if problem.B > 1:
         # one variant at a time: batched matrix products round differently with the batch
         # size and the least-squares fits below amplify that (2.5e-7 in x for the level walk
         # in a batch of three), so a variant's guess, and the path of its solve, would
         # depend on which variants share its batch
-        kw = dict(ds_duration=ds_duration, ss_duration=ss_duration, lift=lift,
-                  heel_pitch=heel_pitch, fit_samples=fit_samples, arm_swing=arm_swing,
-                  balance=balance, balance_passes=balance_passes,
-                  pelvis_smoothing=pelvis_smoothing, lean=lean)
         return torch.cat([initial_guess(problem.select([b]), **kw) for b in range(problem.B)])
     P, sk = problem, problem.skel
     B, G, D = P.B, P.G, P.D

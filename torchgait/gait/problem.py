@@ -486,6 +486,19 @@ class GaitProblem:
             out[fam] = loc
         return out
 
+    def to(self, device=None, dtype=None) -> GaitProblem:
+        """The same problem with its tensors on `device` / in `dtype` (None: unchanged) and
+        the same variable scaling, so that a design vector means the same motion."""
+        sk = self.skel.to(device=device, dtype=dtype)
+
+        def c(t):
+            return t.to(device=sk.device, dtype=sk.dtype)
+
+        out = GaitProblem(sk, self.plan, c(self.gravity), c(self.x_init), c(self.x_final),
+                          c(self.mu), c(self.d_min), c(self.y_max), self.settings)
+        out.lever = c(self.lever)
+        return out
+
     def select(self, index) -> GaitProblem:
         """The sub-problem of variants `index` (list of ints)."""
         index = list(index)

@@ -50,6 +50,22 @@ _PATTERN_POINTS = 3
 _PATTERN_NOISE = 0.05
 
 
+# the LM's normal equations, factorisations and steps are formed in this dtype whatever the
+# problem's: J^T J squares the condition number of J (its rows' lengths span three orders of
+# magnitude and the steps that matter near feasibility lie along singular values 1e-4 to
+# 1e-6 of the largest, docs/benchmark_notes.md), which float32's 1e-7 cannot resolve. The
+# residuals and the Jacobian stay in the problem's dtype; a float64 problem is unchanged.
+LINEAR_ALGEBRA_DTYPE = torch.float64
+
+
+def _wide(J: torch.Tensor) -> torch.Tensor:
+    """A sparse COO (coalesced) J in LINEAR_ALGEBRA_DTYPE (J itself if it already is)."""
+    if J.dtype == LINEAR_ALGEBRA_DTYPE:
+        return J
+    return torch.sparse_coo_tensor(J.indices(), J.values().to(LINEAR_ALGEBRA_DTYPE), J.shape,
+                                   check_invariants=False, is_coalesced=True)
+
+
 def _structure_key(P) -> tuple:
     """What a residual vector's sparsity pattern depends on (not the bodies' sizes, the
     slope, the targets or the weights)."""
@@ -375,19 +391,20 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
         _, r, _ = lsq.merit.violation_at(x, every)
         rho = torch.full((B,), s.descent_rho, dtype=x.dtype, device=x.device)
         Fu, Js = lsq.sparse_jacobian(problem, x, torch.zeros_like(r), rho, clamp=False)
+        Fu, Js = Fu.to(LINEAR_ALGEBRA_DTYPE), [_wide(J) for J in Js]
         nc = Fu.shape[1] - r.shape[1]
         Ft = torch.cat([Fu[:, :nc], torch.zeros_like(r)], 1)    # the equalities held
         always = lsq.always_active(Fu.shape[1])
         steps = []
         for b in range(B):
             JtJ, g = lsq.masked_normal(Js[b], always, Ft[b])
-            D = damping_scale(JtJ.diagonal()[None], torch.zeros(1, dtype=x.dtype,
+            D = damping_scale(JtJ.diagonal()[None], torch.zeros(1, dtype=JtJ.dtype,
                                                                 device=x.device),
                               "geometric")[0]
             L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(s.descent_mu * D))
             steps.append(-torch.cholesky_solve(g[:, None], L)[:, 0] if int(info) == 0
                          else torch.zeros_like(g))
-        return torch.stack(steps)
+        return torch.stack(steps).to(x.dtype)
 
 
 def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, evals, ii,
@@ -406,7 +423,7 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
     rows active at x; damp (b, n). Returns (b, n).
     """
     with torch.no_grad():
-        Fh = lsq.residual(sub, x + h * v, lam, rho)                 # clamped, (b, M)
+        Fh = lsq.residual(sub, x + (h * v).to(x.dtype), lam, rho).to(v.dtype)  # clamped
     evals[ii] += todo.long()
     out = v.clone()
     for b in range(v.shape[0]):
@@ -439,7 +456,6 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     s = settings or SolverSettings()
     t_start = time.perf_counter()
     B, n = x0.shape
-    opts = dict(dtype=x0.dtype, device=x0.device)
     lsq = _LSQ(problem, s)
     merit = lsq.merit
     all_rows = torch.ones(B, dtype=torch.bool, device=x0.device)
@@ -448,7 +464,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     st = _State.start(viol, r0.shape[1], s)
     vcur = viol.clone()     # (B,) worst violation / tolerance at each variant's iterate
     running = st.running
-    mu = torch.full((B,), 1e-3, **opts)
+    mu = torch.full((B,), 1e-3, dtype=LINEAR_ALGEBRA_DTYPE, device=x0.device)
     iters = torch.zeros(B, dtype=torch.long, device=x0.device)
     evals = torch.zeros_like(iters)
     inner = torch.zeros_like(iters)
@@ -477,7 +493,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 Fu_f, Js_f = lsq.sparse_jacobian(merit.sub(fresh), x[fi], lam_eff()[fi],
                                                  st.rho[fi], clamp=not active_set)
                 for j, b in enumerate(fresh):
-                    kept_J[b] = [Js_f[j], None, Fu_f[j]]
+                    kept_J[b] = [_wide(Js_f[j]), None, Fu_f[j].to(LINEAR_ALGEBRA_DTYPE)]
             Fu = torch.stack([kept_J[b][2] for b in idx])
             Js = [kept_J[b][0] for b in idx]
             always = (lsq.always_active(Fu.shape[1]) if active_set
@@ -517,16 +533,18 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             # trust region in the (lever-scaled) variables: at most max_step per entry
             big = dx.abs().max(-1, keepdim=True).values
             dx = dx * (s.max_step / big.clamp(min=s.max_step))
-            xt = x[ii] + dx
+            xt = x[ii] + dx.to(x.dtype)
             with torch.no_grad():
                 if s.lm_reuse > 0:
                     # the unclamped rows too, for a chord step from this point; clamped
                     # as `residual` clamps them (an unclamped row times 0 or 1)
                     Fut, rt = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii],
                                            clamp=not active_set, raw=True)
+                    Fut = Fut.to(LINEAR_ALGEBRA_DTYPE)
                     Ft = Fut * (always | (Fut > 0)) if active_set else Fut
                 else:
                     Ft, rt = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii], raw=True)
+                    Ft = Ft.to(LINEAR_ALGEBRA_DTYPE)
             evals[ii] += todo.long()
             ft = (Ft * Ft).sum(-1)
             ok = todo & torch.isfinite(ft) & (ft < f0)
