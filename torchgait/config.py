@@ -16,9 +16,9 @@ dataclass field below. Sections and what they hold:
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
                     hinge), lm_jacobian (pointwise | colours | direct), lm_damping
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
-                    lm_geodesic (>= 0, 0 off), lm_reuse (0 <= . < 1, 0 off), phases, descent_* (the descent phase;
-                    descent_cycles 0 turns it off), penalty schedule, cost_scale, budgets,
-                    warm_start
+                    lm_geodesic (>= 0, 0 off), lm_reuse (0 <= . < 1, 0 off), phases,
+                    descent_* (the descent phase; descent_cycles 0 turns it off), penalty
+                    schedule, cost_scale, budgets, warm_start
     output          rate_hz, usd (usda | usdc | none), plots, gif
     run             dtype, device, batch_size
     dataset         backend (local | ray), ray_address, ray_num_cpus, keep_shards:

@@ -589,6 +589,9 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             changed = st.update(merit, x, done | budget, done, budget, s)
             inner[changed] = 0
             reuse[changed] = False      # the multipliers or the weight changed F and J
+            for b in idx:
+                if not bool(running[b]):
+                    kept_J[b] = None        # a variant that stopped needs its Jacobian no more
         entry = st.log_entry(iters, evals)
         log.append(entry)
         if progress is not None:
