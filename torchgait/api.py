@@ -208,9 +208,10 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
     The cost pulls a motion away from the constraints much less from a feasible start than
     from a guess. Iterations, evaluations and wall time of all phases are summed; the status
     is the full phase's, or, for a variant that skipped it, the feasibility phase's (its
-    rho is then the feasibility phase's and it has no multiplier updates). A variant whose full phase ends worse than tolerance while its
-    feasibility phase had met it gets the feasible motion back (status `max_iter`: feasible,
-    not optimal), so nothing the solver found is lost.
+    rho is then the feasibility phase's and it has no multiplier updates). A variant whose
+    full phase ends worse than tolerance while its feasibility phase had met it gets the
+    feasible motion back (status `max_iter`: feasible, not optimal), so nothing the solver
+    found is lost.
     """
     from .solve.gauss_newton import solve_batch_lm
 
