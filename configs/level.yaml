@@ -51,6 +51,8 @@ cost:
   utp: 1.0                    # upright trunk posture, the paper's only cost
   joint_acceleration: 0.0
   total_time: 0.0
+  utp_top: spine3             # upper end of Eq. 27's trunk line: spine3 (the paper's x_sp3)
+                              # or shoulders (the top of the thorax, so any lean costs)
 
 discretization:
   segments_per_stage: 6       # the paper: 1

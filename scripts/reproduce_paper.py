@@ -3,6 +3,7 @@ with Kim et al. 2008, Table 3 and Fig. 11.
 
     python scripts/reproduce_paper.py [--out runs/paper] [--max-evals N] [--inner lm|lbfgs]
                                       [--alone] [--samples-per-segment K]
+                                      [--utp-top spine3|shoulders]
 
 Prints, side by side with the paper: status, cost (paper scale: unit gravity direction
 in Eq. 27), mean trunk tilt, total travel time, every stage duration, iterations,
@@ -12,7 +13,8 @@ from the same initial guess and prints the largest joint-angle difference from t
 at the samples (the batch must not change any variant's solve). --samples-per-segment
 overrides the configs' discretization.samples_per_segment (1: six samples per stage, as
 the paper; 2 holds the constraints much closer between the samples, at about ten times
-the solve time).
+the solve time). --utp-top overrides the configs' cost.utp_top, the upper end of Eq. 27's
+trunk line (spine3: the paper's third spinal joint; shoulders: the top of the thorax).
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ def main(argv=None) -> int:
                     help="also solve each walk alone and compare with the batch")
     ap.add_argument("--samples-per-segment", type=int, default=None,
                     help="override discretization.samples_per_segment of the three configs")
+    ap.add_argument("--utp-top", choices=["spine3", "shoulders"], default=None,
+                    help="override cost.utp_top of the three configs")
     args = ap.parse_args(argv)
     if args.samples_per_segment is not None and args.samples_per_segment < 1:
         ap.error(f"--samples-per-segment {args.samples_per_segment}: allowed is an integer >= 1")
@@ -62,6 +66,8 @@ def main(argv=None) -> int:
         if args.samples_per_segment is not None:
             cfg = dataclasses.replace(cfg, discretization=dataclasses.replace(
                 cfg.discretization, samples_per_segment=args.samples_per_segment))
+        if args.utp_top is not None:
+            cfg = dataclasses.replace(cfg, cost=dataclasses.replace(cfg.cost, utp_top=args.utp_top))
         variants += expand_variants(cfg)
     t0 = time.perf_counter()
     last = [0.0]

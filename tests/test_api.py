@@ -157,3 +157,17 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase():
     assert off.status == late.status == ["converged"]
     assert torch.equal(late.x, off.x)
     assert int(late.iterations[0]) > int(off.iterations[0])
+
+
+def test_cost_utp_top_reaches_the_problem():
+    """cost.utp_top picks the frames of Eq. 27's upper point; the default is the paper's."""
+    cfg = config_from_dict({"plan": {"n_steps": 1}, "discretization": {"segments_per_stage": 1}})
+    P = build_problem(expand_variants(cfg))
+    assert P.settings.utp_top == "spine3" and len(P.sp3_frames) == 1
+    cfg = config_from_dict({"plan": {"n_steps": 1}, "discretization": {"segments_per_stage": 1},
+                            "cost": {"utp_top": "shoulders"}})
+    P = build_problem(expand_variants(cfg))
+    sk = P.skel
+    assert P.settings.utp_top == "shoulders"
+    assert P.sp3_frames == [int(sk.segment_frame[sk.segment_index(n)])
+                            for n in ("upperarm_r", "upperarm_l")]

@@ -117,6 +117,8 @@ def test_partial_sections_keep_other_defaults(tmp_path):
     cfg = config_from_dict({"cost": {"total_time": 0.5}, "surface": None,
                             "model": {"anthropometry": {"length_factors": None}}})
     assert cfg.cost.weights() == {"utp": 1.0, "total_time": 0.5}
+    assert cfg.cost.utp_top == "spine3"
+    assert config_from_dict({"cost": {"utp_top": "shoulders"}}).cost.weights() == {"utp": 1.0}
     assert cfg.surface == C.SurfaceSection()
     # name defaults to the file stem, made filesystem-safe
     assert load_config(_write(tmp_path, "plan: {n_steps: 2}\n", "my walk.yaml")).name == "my_walk"
@@ -167,6 +169,7 @@ BAD = {
     "polish phase": ({"solver": {"polish_phase": "yes"}}, ["solver.polish_phase = 'yes'"]),
     "negative cost": ({"cost": {"utp": -1}}, ["cost.utp = -1", ">= 0"]),
     "unknown cost term": ({"cost": {"jerk": 1}}, ["cost.jerk = 1", "unknown key in cost"]),
+    "utp top": ({"cost": {"utp_top": "neck"}}, ["cost.utp_top = 'neck'", "spine3", "shoulders"]),
     "length factor 3": ({"model": {"anthropometry": {"length_factors": {"thigh": 3}}}},
                         ["model.anthropometry.length_factors.thigh = 3", "> 0 and < 3"]),
     "tolerance family": ({"discretization": {"tolerances": {"zmpp": 1e-3}}},

@@ -45,7 +45,8 @@ def problem_settings(cfg: RunConfig) -> ProblemSettings:
     d = cfg.discretization
     return ProblemSettings(segments_per_stage=d.segments_per_stage,
                            samples_per_segment=d.samples_per_segment,
-                           cost_weights=cfg.cost.weights(), tolerances=dict(d.tolerances))
+                           cost_weights=cfg.cost.weights(), tolerances=dict(d.tolerances),
+                           utp_top=cfg.cost.utp_top)
 
 
 def solver_settings(cfg: RunConfig) -> SolverSettings:

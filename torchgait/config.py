@@ -11,7 +11,8 @@ dataclass field below. Sections and what they hold:
                     step_length / step_width (optional targets for the initial guess)
     surface         slope, slope_unit, friction
     gait            d_min [s], y_max [N m], max_total_time [s]
-    cost            weights of the cost terms utp, joint_acceleration, total_time
+    cost            weights of the cost terms utp, joint_acceleration, total_time;
+                    utp_top (spine3 | shoulders), the upper end of the UTP trunk line
     discretization  segments_per_stage, samples_per_segment, tolerances {family: tol}
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
                     hinge), lm_jacobian (pointwise | colours | direct), lm_damping
@@ -188,15 +189,20 @@ class GaitSection:
 
 @dataclass(frozen=True)
 class CostSection:
-    """Weights of the cost terms; a term not written keeps its default (utp 1, others 0)."""
+    """Weights of the cost terms; a term not written keeps its default (utp 1, others 0).
+
+    utp_top: the upper end of the UTP cost's trunk line (ProblemSettings.utp_top): "spine3",
+    the paper's third spinal joint centre, or "shoulders", the top of the thorax.
+    """
 
     utp: float = 1.0
     joint_acceleration: float = 0.0
     total_time: float = 0.0
+    utp_top: str = "spine3"
 
     def weights(self) -> dict[str, float]:
         """{term: weight} of the non-zero terms (ProblemSettings.cost_weights)."""
-        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) != 0}
+        return {k: getattr(self, k) for k in COST_TERMS if getattr(self, k) != 0}
 
 
 @dataclass(frozen=True)
@@ -555,7 +561,7 @@ _SCHEMA: dict[str, Any] = {
         "y_max": _num(gt=0, unit="N m"),
         "max_total_time": _num(gt=0, optional=True, unit="s"),
     },
-    "cost": {k: _num(ge=0) for k in COST_TERMS},
+    "cost": {**{k: _num(ge=0) for k in COST_TERMS}, "utp_top": _choice("spine3", "shoulders")},
     "discretization": {
         "segments_per_stage": _int(1),
         "samples_per_segment": _int(1),

@@ -1,12 +1,13 @@
 """GaitProblem: packing, batching, dtypes, gradients, static ends and evaluate_at."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from torchgait.dynamics import slope_gravity
+from torchgait.dynamics import slope_gravity, trunk_tilt
 from torchgait.gait.guess import initial_guess
 from torchgait.gait.problem import GaitProblem, ProblemSettings
 from torchgait.gait.stepping import make_plan, walk_stages
@@ -174,6 +175,44 @@ def test_gradcheck_of_zmp_and_utp(skel, x_guess):
 
     z = x0[:, idx].clone().requires_grad_()
     assert torch.autograd.gradcheck(f, (z,), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_utp_top_shoulders_sees_the_thorax_lean_that_spine3_misses(skel):
+    """Eq. 27's line from the pelvis centre to spine3 stays vertical under an S-bend of the
+    lumbar spine (spine1 flexed forward, spine2 back so that spine3 is straight above the
+    pelvis centre) while the thorax above leans; the line to the shoulders' midpoint sees it."""
+    P3 = make_problem(skel, slopes=(0.0,))
+    Ps = make_problem(skel, slopes=(0.0,), settings=replace(SMALL, utp_top="shoulders"))
+    L = {k: float(v) / 100 for k, v in (("L0", 5.63), ("L1", 5.44), ("L2", 6.00), ("L3", 18.13))}
+    b = 0.2                                          # spine1 flexion [rad]
+    lean = math.asin(-L["L1"] * math.sin(b) / L["L2"])  # the abdomen's (and thorax's) pitch
+    q = torch.zeros(1, 1, P3.D, dtype=F64)
+    q[..., P3.skel.dof_index("pelvis_tz")] = 1.0
+    q[..., P3.skel.dof_index("spine1_flexion")] = b
+    q[..., P3.skel.dof_index("spine2_flexion")] = lean - b
+    body3, kin = P3.body(q, torch.zeros_like(q), torch.zeros_like(q), full=True)
+    bodys = Ps.body(q, torch.zeros_like(q), torch.zeros_like(q))
+    g = P3.gravity
+    f3, tilt3 = trunk_tilt(body3.pelvis, body3.sp3, g)
+    assert float(f3.max()) < 1e-20 and float(tilt3.max()) < 1e-9
+    # the shoulders' midpoint is L3 up the thorax's own z axis from spine3
+    R_th = kin.frame_rot[:, :, P3.sp3_frames[0]]
+    top = body3.sp3 + L["L3"] * R_th[..., :, 2]
+    torch.testing.assert_close(bodys.sp3, top, rtol=0, atol=1e-12)
+    assert torch.equal(bodys.pelvis, body3.pelvis)
+    fs, tilts = trunk_tilt(bodys.pelvis, bodys.sp3, g)
+    d = bodys.sp3 - bodys.pelvis
+    expected = math.atan2(float(d[..., 0].abs().max()), float(d[..., 2].max()))
+    assert float(tilts.max()) == pytest.approx(expected, rel=1e-9)
+    assert float(tilts.max()) > 0.05 and float(fs.max()) > 1e-4
+    # and the cost the solver sees follows the line
+    x = initial_guess(Ps)
+    ev3, evs = P3.evaluate(x), Ps.evaluate(x)
+    assert not torch.equal(ev3.cost["utp"], evs.cost["utp"])
+    for k in ev3.residuals:
+        assert torch.equal(ev3.residuals[k], evs.residuals[k])
+    with pytest.raises(ValueError, match="utp_top = 'neck'.*'spine3', 'shoulders'"):
+        ProblemSettings(utp_top="neck")
 
 
 # ---------------------------------------------------------------- static ends

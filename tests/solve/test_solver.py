@@ -249,13 +249,15 @@ def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
 
 
 @pytest.mark.parametrize("mode", ["pointwise", "colours", "direct"])
-@pytest.mark.parametrize("inertia", [1.0, 0.5])
-def test_colored_jacobian_equals_dense(skel, mode, inertia):
+@pytest.mark.parametrize("change", [{}, {"inertia_scale": 0.5}, {"utp_top": "shoulders"}],
+                         ids=["full", "inertia0.5", "shoulders"])
+def test_colored_jacobian_equals_dense(skel, mode, change):
     """Each way of forming the LM's compressed Jacobian (the chain rule through the samples,
     the written-out forward mode along the colours, functorch's forward mode along the
-    colours) decompresses to the dense forward-mode Jacobian, with the full dynamics and
-    with the inertia scaled (the homotopy's quasi-static steps)."""
-    P = small_problem(skel, slopes=(0.0, 0.15), settings=replace(SMALL, inertia_scale=inertia))
+    colours) decompresses to the dense forward-mode Jacobian, with the full dynamics, with
+    the inertia scaled (the homotopy's quasi-static steps) and with the UTP line to the
+    shoulders (a cost row that averages two frames)."""
+    P = small_problem(skel, slopes=(0.0, 0.15), settings=replace(SMALL, **change))
     x = initial_guess(P)
     lsq = _LSQ(P, SolverSettings(lm_jacobian=mode))
     _, r, _ = lsq.merit.violation_at(x, torch.ones(2, dtype=torch.bool))

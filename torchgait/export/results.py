@@ -68,7 +68,7 @@ def dense_arrays(problem, x: torch.Tensor, b: int, rate_hz: float = 100.0) -> di
         stage_time = torch.cat([torch.zeros(1, dtype=knots.dtype, device=knots.device),
                                 d_stage[0].cumsum(0)])
         _, tilt = trunk_tilt(kin.frame_pos[:, :, sub.pelvis_frame],
-                             kin.frame_pos[:, :, sub.sp3_frame], sub.gravity)
+                             sub.trunk_top(kin.frame_pos), sub.gravity)
         sk = sub.skel
         gaps = torch.cat([d_outer[0, :2], (d_stage[0] / sub.settings.segments_per_stage)
                           .repeat_interleave(sub.settings.segments_per_stage), d_outer[0, 2:]])

@@ -28,6 +28,14 @@ from . import constraints as C
 from .stepping import SteppingPlan
 
 COST_TERMS = ("utp", "joint_acceleration", "total_time")
+# The upper end of the trunk line whose tilt from gravity Eq. 27 measures, as the segments
+# whose frame origins (joint centres) are averaged. "spine3" is the paper's x_sp3, the centre
+# of the third spinal joint (q7), at the base of the thorax. In this model's spine (spine1 and
+# spine2 flex, spine3 only turns) the pelvis-sp3 line can stay vertical while the lumbar spine
+# bends into an S and the thorax (20 kg) leans, so Eq. 27 does not see the thorax's lean.
+# "shoulders", the midpoint of the two shoulder joint centres (the top of the thorax), makes
+# the line run through the whole trunk, so that any lean of the thorax costs.
+UTP_TOPS = {"spine3": ("thorax",), "shoulders": ("upperarm_r", "upperarm_l")}
 
 
 @dataclass(frozen=True)
@@ -46,6 +54,8 @@ class ProblemSettings:
     dof_scale: "lever" optimises control points multiplied by a typical lever arm of each
         coordinate (about how far 1 rad of it moves the body's points, in m), so that a unit
         step means a similar displacement for every coordinate; "none" uses raw units.
+    utp_top: the upper end of Eq. 27's trunk line, a key of UTP_TOPS: "spine3" (the paper's
+        x_sp3, default) or "shoulders" (the midpoint of the shoulder joint centres).
     inertia_scale: factor on the segment accelerations in the ZMP, yaw and friction wrench
         (Eqs. 1-8): 1 is the paper's dynamics, 0 the quasi-static walk in which the ZMP is the
         COM's projection along gravity. Values in between give the homotopy of the solver's
@@ -60,6 +70,7 @@ class ProblemSettings:
     static_ends: str = "exact"
     dof_scale: str = "lever"
     inertia_scale: float = 1.0
+    utp_top: str = "spine3"
 
     def __post_init__(self):
         for k in ("segments_per_stage", "samples_per_segment"):
@@ -75,6 +86,8 @@ class ProblemSettings:
             raise ValueError(f"inertia_scale = {self.inertia_scale!r}: must be in [0, 1]")
         if self.static_ends not in ("exact", "constraint"):
             raise ValueError(f"static_ends = {self.static_ends!r}: allowed 'exact' or 'constraint'")
+        if self.utp_top not in UTP_TOPS:
+            raise ValueError(f"utp_top = {self.utp_top!r}: allowed {list(UTP_TOPS)}")
         if self.dof_scale not in ("lever", "none"):
             raise ValueError(f"dof_scale = {self.dof_scale!r}: allowed 'lever' or 'none'")
         for k in list(self.tolerances) + list(self.families):
@@ -117,7 +130,8 @@ class BodyPieces(NamedTuple):
     samples, P foot points.
 
     point_pos, point_vel: (B, N, P, 3) foot contact points [m, m/s].
-    pelvis, sp3: (B, N, 3) the pelvis centre and the third spinal joint centre (Eq. 27) [m].
+    pelvis, sp3: (B, N, 3) the two ends of Eq. 27's trunk line [m]: the pelvis centre and
+    x_sp3, the third spinal joint centre (or the shoulders' midpoint, ProblemSettings.utp_top).
     com: (B, N, 3) whole-body COM [m]. zmp: (B, N, 3) [m]. yaw: (B, N) yaw moment about the
     ZMP [N m]. tangential, normal: (B, N) ground reaction in-plane magnitude and normal
     force [N].
@@ -236,8 +250,10 @@ class GaitProblem:
         self.N = self.sample_segment.numel()
         self.lt1 = self.skel.point_names.index("LT1")
         self.pelvis_frame = int(self.skel.segment_frame[self.skel.segment_index("pelvis")])
-        # x_sp3 of Eq. 27: the centre of the third spinal joint = origin of the thorax frame
-        self.sp3_frame = int(self.skel.segment_frame[self.skel.segment_index("thorax")])
+        # x_sp3 of Eq. 27: the centre of the third spinal joint = origin of the thorax frame,
+        # or the mean of the frame origins that settings.utp_top names (UTP_TOPS)
+        self.sp3_frames = [int(self.skel.segment_frame[self.skel.segment_index(n)])
+                           for n in UTP_TOPS[self.settings.utp_top]]
         self.weight = self.skel.total_mass() * self.gravity.norm(dim=-1)        # (B,) [N]
 
     # ------------------------------------------------------------------ packing
@@ -324,9 +340,15 @@ class GaitProblem:
         m = self.skel.segment_mass[:, None, :, None]
         com = (m * kin.com_pos).sum(2) / m.sum(2)
         body = BodyPieces(kin.point_pos, kin.point_vel, kin.frame_pos[:, :, self.pelvis_frame],
-                          kin.frame_pos[:, :, self.sp3_frame], com, w.zmp, w.yaw,
+                          self.trunk_top(kin.frame_pos), com, w.zmp, w.yaw,
                           w.tangential, w.normal)
         return (body, kin) if full else body
+
+    def trunk_top(self, frame_pos: torch.Tensor) -> torch.Tensor:
+        """x_sp3 of Eq. 27 from frame origins (..., F, 3) -> (..., 3): the thorax frame's
+        origin, or the mean of the frames that settings.utp_top names."""
+        f = self.sp3_frames
+        return frame_pos[..., f[0], :] if len(f) == 1 else frame_pos[..., f, :].mean(-2)
 
     def body_jvp(self, q, qd, qdd, *tangents):
         """`body` and its directional derivatives, written-out forward mode
@@ -351,7 +373,7 @@ class GaitProblem:
             else:
                 t_com = (m * tk.com_pos).sum(3) / m.sum(2)
                 pelvis = tk.frame_pos[:, :, :, self.pelvis_frame]
-                sp3 = tk.frame_pos[:, :, :, self.sp3_frame]
+                sp3 = self.trunk_top(tk.frame_pos)
             out.append(BodyPieces(tk.point_pos, tk.point_vel, pelvis, sp3, t_com, tw.zmp,
                                   tw.yaw, tw.tangential, tw.normal))
         return body, out
