@@ -215,6 +215,26 @@ def test_utp_top_shoulders_sees_the_thorax_lean_that_spine3_misses(skel):
         ProblemSettings(utp_top="neck")
 
 
+@pytest.mark.parametrize("change", [{}, {"inertia_scale": 0.5, "utp_top": "shoulders"}])
+def test_body_partials_equal_body_jvp_along_the_unit_tangents(skel, x_guess, change):
+    """The closed-form body derivatives that the LM's Jacobian uses equal the written-out
+    forward mode along the unit tangents of q, qd and qdd, field by field, on three slopes."""
+    P = make_problem(skel, settings=replace(SMALL, **change))
+    q, qd, qdd, _, _ = P.sample_state(x_guess)
+    D = P.D
+    e = torch.eye(D, dtype=F64)[:, None, None, :].expand(D, *q.shape)
+    body0, ref = P.body_jvp(q, qd, qdd, (e, None, None), (None, e, None), (None, None, e))
+    body1, got = P.body_partials(q, qd, qdd)
+    for a, b in zip(body0, body1, strict=True):
+        assert torch.equal(a, b)
+    for kind_ref, kind_got in zip(ref, got, strict=True):
+        for name, r, g in zip(kind_ref._fields, kind_ref, kind_got, strict=True):
+            assert (r is None) == (g is None), name
+            if r is not None:
+                torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-10 * float(r.abs().max()),
+                                           msg=name)
+
+
 # ---------------------------------------------------------------- static ends
 
 @pytest.mark.parametrize("scale", [1.0, 5.0])

@@ -11,6 +11,7 @@ from torchgait.model.kinematics import (
     axis_angle_to_matrix,
     forward_kinematics,
     kinematics_jvp,
+    kinematics_partials,
     whole_body_com,
 )
 
@@ -558,6 +559,35 @@ def test_kinematics_jvp_equals_forward_mode_autograd(bodies, given, dtype):
     # leaving dq out is what spares the positions: they must come back as None then
     if not given[0]:
         assert got.frame_pos is None and got.frame_rot is None and got.point_pos is None
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_kinematics_partials_equal_forward_mode_autograd_along_every_coordinate(bodies, dtype):
+    """The closed-form derivatives by each q_j, qd_j, qdd_j (geometric Jacobian columns and
+    their time derivatives) equal torch.func.jvp along the D unit tangents of q, of qd and
+    of qdd, for three bodies (prismatic and revolute DOFs, every depth of the tree)."""
+    traj = Trajectory(3, seed=11, dtype=dtype)
+    q, qd, qdd = traj(torch.linspace(0, 1, 4))
+    sk = bodies.to(dtype=dtype)
+    D = q.shape[-1]
+    e = torch.eye(D, dtype=dtype)[:, None, None, :].expand(D, *q.shape).contiguous()
+    z = torch.zeros_like(e)
+    kin = forward_kinematics(sk, q, qd, qdd)
+    parts = kinematics_partials(sk, kin)
+    tol = dict(rtol=1e-10, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-4, atol=1e-4)
+    for part, tangents in zip(parts, [(e, z, z), (z, e, z), (z, z, e)], strict=True):
+        ref = dict(zip(FIELDS, _vmapped_jvp(sk, q, qd, qdd, *tangents), strict=True))
+        for name in part._fields:
+            a, r = getattr(part, name), ref[name]
+            if a is None:        # reported as zero: must be zero
+                assert float(r.abs().max()) == 0.0, name
+                continue
+            assert a.shape == (D, *getattr(kin, name).shape) and a.dtype == dtype, name
+            torch.testing.assert_close(a, r, **{k: v * max(1.0, float(r.abs().max()))
+                                                 for k, v in tol.items()}, msg=name)
+    # a derivative that is not zero somewhere is reported (the test is not vacuous)
+    assert all(getattr(parts[0], n) is not None for n in parts[0]._fields)
+    assert parts[1].point_vel is not None and parts[2].com_acc is not None
 
 
 def test_kinematics_jvp_needs_a_tangent(skel):

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from .. import spline
 from ..dynamics import igf_wrench, igf_wrench_jvp, trunk_tilt
-from ..model.kinematics import Kinematics, forward_kinematics, kinematics_jvp
+from ..model.kinematics import Kinematics, forward_kinematics, kinematics_jvp, kinematics_partials
 from ..model.skeleton import Skeleton
 from . import constraints as C
 from .stepping import SteppingPlan
@@ -358,25 +358,39 @@ class GaitProblem:
         tangents or None (zero). Returns (BodyPieces, [BodyPieces of (K, ...) tangents, one
         per triple, None for the fields whose tangent is zero]).
         """
-        s = self.settings
         body, kin = self.body(q, qd, qdd, full=True)
+        return body, [self._body_tangent(kin, kinematics_jvp(self.skel, kin, q, qd, qdd, *t))
+                      for t in tangents]
+
+    def body_partials(self, q, qd, qdd):
+        """`body` and its derivatives by every coordinate at each instant: what
+        body_jvp(q, qd, qdd, (e, None, None), (None, e, None), (None, None, e)) gives for the
+        D unit tangents e, from the closed-form kinematics_partials instead of the recursion.
+
+        q, qd, qdd: (B, T, D). Returns (BodyPieces, [by q, by qd, by qdd]), each a BodyPieces
+        of (D, B, T, ...) derivatives, None for the fields that do not depend on that kind.
+        """
+        body, kin = self.body(q, qd, qdd, full=True)
+        return body, [self._body_tangent(kin, tk) for tk in kinematics_partials(self.skel, kin)]
+
+    def _body_tangent(self, kin: Kinematics, tk) -> BodyPieces:
+        """The BodyPieces tangent from the kinematics' tangent tk (K leading; a Kinematics or
+        Partials, None for zero fields)."""
+        s = self.settings
         acc = kin.com_acc if s.inertia_scale == 1.0 else s.inertia_scale * kin.com_acc
         m = self.skel.segment_mass[:, None, :, None]
-        out = []
-        for dq, dqd, dqdd in tangents:
-            tk = kinematics_jvp(self.skel, kin, q, qd, qdd, dq, dqd, dqdd)
-            t_acc = tk.com_acc if s.inertia_scale == 1.0 else s.inertia_scale * tk.com_acc
-            tw = igf_wrench_jvp(self.skel.segment_mass, kin.com_pos, acc, self.gravity,
-                                tk.com_pos, t_acc)
-            if tk.frame_pos is None:        # no position tangent (dq None)
-                t_com = pelvis = sp3 = None
-            else:
-                t_com = (m * tk.com_pos).sum(3) / m.sum(2)
-                pelvis = tk.frame_pos[:, :, :, self.pelvis_frame]
-                sp3 = self.trunk_top(tk.frame_pos)
-            out.append(BodyPieces(tk.point_pos, tk.point_vel, pelvis, sp3, t_com, tw.zmp,
-                                  tw.yaw, tw.tangential, tw.normal))
-        return body, out
+        t_acc = None if tk.com_acc is None else (
+            tk.com_acc if s.inertia_scale == 1.0 else s.inertia_scale * tk.com_acc)
+        tw = igf_wrench_jvp(self.skel.segment_mass, kin.com_pos, acc, self.gravity,
+                            tk.com_pos, t_acc)
+        if tk.frame_pos is None:        # no position tangent (dq None)
+            t_com = pelvis = sp3 = None
+        else:
+            t_com = (m * tk.com_pos).sum(3) / m.sum(2)
+            pelvis = tk.frame_pos[:, :, :, self.pelvis_frame]
+            sp3 = self.trunk_top(tk.frame_pos)
+        return BodyPieces(tk.point_pos, tk.point_vel, pelvis, sp3, t_com, tw.zmp,
+                          tw.yaw, tw.tangential, tw.normal)
 
     def assemble(self, q, qd, qdd, d_stage, t, body: BodyPieces, kin: Kinematics | None = None,
                  contact=None, bos_edges=None, bos_mask=None, quadrature: bool = True

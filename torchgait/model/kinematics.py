@@ -14,11 +14,16 @@ Origins follow rigid-body transport (v = v_p + w_p x r, acc = acc_p + dw_p x r
 step per DOF, all DOFs at the same depth of the tree are processed together
 (about 14 steps for the 31 DOFs), which cuts the number of small tensor ops.
 No finite differences anywhere; everything is differentiable by autograd.
+
+Derivatives: `kinematics_jvp` differentiates the recursion along K tangents (forward mode
+written out); `kinematics_partials` gives the derivatives by every single coordinate in
+closed form, from each DOF's geometric Jacobian column and its time derivatives.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -340,6 +345,112 @@ def kinematics_jvp(skel: Skeleton, kin: Kinematics, q: torch.Tensor, qd: torch.T
     joint_pos = pick(t_pos, skel.segment_frame.to(q.device))
     return Kinematics(t_rot, t_pos, t_vel, t_acc, t_omega, t_alpha, joint_pos, com_pos, com_vel,
                       com_acc, point_pos, point_vel, point_acc)
+
+
+class Partials(NamedTuple):
+    """Derivatives of kinematic quantities by each coordinate, D coordinates leading.
+
+    Each field is (D, *shape of the Kinematics field) or None where it is zero:
+    frame_pos (D, B, T, D, 3), point_pos / point_vel (D, B, T, P, 3), com_pos / com_acc
+    (D, B, T, S, 3); entry [j] is the derivative by coordinate j (by q_j, qd_j or qdd_j).
+    """
+
+    frame_pos: torch.Tensor | None
+    point_pos: torch.Tensor | None
+    point_vel: torch.Tensor | None
+    com_pos: torch.Tensor | None
+    com_acc: torch.Tensor | None
+
+
+# (id of a skeleton's dof_parent tensor, device) -> (that tensor, (D, D) ancestor mask)
+_ANCESTORS: dict = {}
+
+
+def _ancestors(skel: Skeleton, device) -> torch.Tensor:
+    """(D, D) bool, [f, k]: DOF k lies on the chain from the ground to DOF frame f, f included."""
+    key = (id(skel.dof_parent), str(device))
+    hit = _ANCESTORS.get(key)
+    if hit is not None and hit[0] is skel.dof_parent:
+        return hit[1]
+    parent = skel.dof_parent.tolist()
+    D = len(parent)
+    A = torch.zeros(D, D, dtype=torch.bool)
+    for f in range(D):
+        k = f
+        while k >= 0:
+            A[f, k] = True
+            k = parent[k]
+    A = A.to(device)
+    if len(_ANCESTORS) > 64:
+        _ANCESTORS.clear()
+    _ANCESTORS[key] = (skel.dof_parent, A)
+    return A
+
+
+def kinematics_partials(skel: Skeleton, kin: Kinematics) -> tuple[Partials, Partials, Partials]:
+    """The kinematics' derivatives by every coordinate q_j, qd_j and qdd_j in closed form.
+
+    What `kinematics_jvp` gives along the D unit tangents of q, of qd and of qdd, without
+    the recursion: a point x carried by a frame below DOF j moves, per unit of q_j, by the
+    DOF's geometric Jacobian column
+
+        revolute:  J = a x (x - p),   prismatic:  J = a,
+
+    with a the DOF's world axis and p its frame origin. Since x depends on t only through
+    q, d(xdot)/dq_j = dJ/dt, d(xddot)/dq_j = d2J/dt2, d(xddot)/dqd_j = 2 dJ/dt and
+    d(xdot)/dqd_j = d(xddot)/dqdd_j = J, where, with w and dw the angular velocity and
+    acceleration of the DOF's parent frame (in which a is fixed), r = x - p,
+
+        a' = w x a,  a'' = dw x a + w x a',
+        J' = a' x r + a x r',   J'' = a'' x r + 2 a' x r' + a x r''   (revolute),
+        J' = a',  J'' = a''                                            (prismatic).
+
+    Args:
+        skel: the Skeleton of `kin`.
+        kin: forward_kinematics(skel, q, qd, qdd), (B, T) instants.
+    Returns:
+        Partials by q, by qd and by qdd (Partials: which fields are None).
+    """
+    dev = kin.frame_pos.device
+    opts = dict(dtype=kin.frame_pos.dtype, device=dev)
+    A = _ancestors(skel, dev)
+    parent = skel.dof_parent.to(dev)
+    prism = (skel.dof_type.to(dev) == PRISMATIC).to(opts["dtype"])
+    pm, rm = prism[:, None, None, None, None], 1 - prism[:, None, None, None, None]
+    axis = skel.dof_axis.to(**opts)                                     # (D, 3)
+    lead = lambda t: t.movedim(2, 0)[:, :, :, None]  # noqa: E731      (B, T, D, 3) -> (D, B, T, 1, 3)
+    a = (kin.frame_rot @ axis[:, :, None])[..., 0]                      # (B, T, D, 3)
+    pad = lambda t: torch.cat([torch.zeros_like(t[:, :, :1]), t], 2)  # noqa: E731
+    # the parent frame's rates (the ground's are zero: index 0 of the padded tensors)
+    w = pad(kin.frame_omega).index_select(2, parent + 1)
+    dw = pad(kin.frame_alpha).index_select(2, parent + 1)
+    a1 = torch.linalg.cross(w, a, dim=-1)
+    a2 = torch.linalg.cross(dw, a, dim=-1) + torch.linalg.cross(w, a1, dim=-1)
+    a, a1, a2 = lead(a), lead(a1), lead(a2)
+    p, v, acc = lead(kin.frame_pos), lead(kin.frame_vel), lead(kin.frame_acc)
+    cross = lambda x, y: torch.linalg.cross(x.expand_as(y), y, dim=-1)  # noqa: E731
+
+    def carried(frames, x, xd=None, xdd=None, order=0):
+        # J (and J', J'') at points x (B, T, X, 3) carried by DOF frames (X,), as (D, B, T, X, 3)
+        mask = A.index_select(0, frames.to(dev)).t().to(opts["dtype"])[:, None, None, :, None]
+        r = x[None] - p
+        out = [(rm * cross(a, r) + pm * a) * mask]
+        if order >= 1:
+            rd = xd[None] - v
+            out.append((rm * (cross(a1, r) + cross(a, rd)) + pm * a1) * mask)
+        if order >= 2:
+            rdd = xdd[None] - acc
+            out.append((rm * (cross(a2, r) + 2 * cross(a1, rd) + cross(a, rdd)) + pm * a2) * mask)
+        return out
+
+    frames = torch.arange(kin.frame_pos.shape[2], device=dev)
+    (J_f,) = carried(frames, kin.frame_pos)
+    J_p, Jd_p = carried(skel.point_frame, kin.point_pos, kin.point_vel, order=1)
+    J_c, Jd_c, Jdd_c = carried(skel.segment_frame, kin.com_pos, kin.com_vel, kin.com_acc, order=2)
+    by_q = Partials(J_f, J_p, Jd_p, J_c, Jdd_c)
+    by_qd = Partials(None, None, J_p, None, 2 * Jd_c)
+    by_qdd = Partials(None, None, None, None, J_c)
+    return by_q, by_qd, by_qdd
 
 
 def whole_body_com(skel: Skeleton, kin: Kinematics) -> tuple[torch.Tensor, torch.Tensor]:

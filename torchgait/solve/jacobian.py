@@ -19,12 +19,15 @@ vectors for a dense Jacobian) can be formed three ways, equal to rounding:
 - "pointwise" (the default): as "colours", but the body's derivatives are taken by each of
   the D coordinates q_j, qd_j, qdd_j set at every sample at once (3 D tangents, whatever
   K), which is exact because the body quantities at a sample depend on the coordinates at
-  that sample only; a qd tangent leaves the positions untouched and a qdd tangent the
-  velocities too, so those pass through only part of the kinematics. The seeds' tangents
+  that sample only. Those derivatives come in closed form from the DOFs' geometric
+  Jacobian columns and their time derivatives (GaitProblem.body_partials,
+  model/kinematics.py kinematics_partials), not from the recursion. The seeds' tangents
   of the body are then contracted from these, one variant at a time (BLAS picks kernels by
   the operands' shapes, and a variant's Jacobian must not depend on its batch).
 
-On the level walk (B = 1, 134 colours, 2 cores) the three take about 280 / 170 / 125 ms.
+On the level walk (B = 1, 134 colours, 2 cores) the three took about 280 / 170 / 125 ms
+with the pointwise body derivatives from the recursion; in closed form the pointwise one
+takes 91 ms (fastest of 30 calls; 166 ms before, measured side by side).
 """
 
 from __future__ import annotations
@@ -63,27 +66,33 @@ def compressed_jacobian(problem, x: torch.Tensor, seeds: torch.Tensor, outer,
         body0, (dbody,) = problem.body_jvp(q, qd, qdd, dstate[:3])
     else:
         D = q.shape[-1]
-        e = torch.eye(D, dtype=x.dtype, device=x.device)[:, None, None, :].expand(D, *q.shape)
         # (D, B, N, ...) per body quantity: its derivative by coordinate j at every sample,
-        # for q, qd and qdd in turn (None where it is zero)
-        body0, by = problem.body_jvp(q, qd, qdd, (e, None, None), (None, e, None),
-                                     (None, None, e))
+        # for q, qd and qdd in turn (None where it is zero), in closed form
+        body0, by = problem.body_partials(q, qd, qdd)
         dq = dstate[:3]                                           # 3 x (K, B, N, D)
         K = seeds.shape[0]
 
-        def along(p0, *by_kind):
-            out = torch.zeros(K, *p0.shape, dtype=x.dtype, device=x.device)
-            flat_out = out.view(K, *p0.shape[:2], -1)
-            for a, d in zip(by_kind, dq, strict=True):
-                if a is None:
-                    continue
-                a = a.reshape(D, *p0.shape[:2], -1)
-                for b in range(a.shape[1]):
-                    flat_out[:, b] += torch.einsum("jnf,knj->knf", a[:, b].contiguous(),
-                                                   d[:, b].contiguous())
-            return out
-
-        dbody = type(body0)(*(along(*z) for z in zip(body0, *by, strict=True)))
+        # one contraction per variant for every field and kind at once:
+        # A (3D, B, N, F) stacks the derivatives by q_j, qd_j, qdd_j (rows) of every field's
+        # flattened components (columns, zeros where a field does not depend on a kind),
+        # and the seeds' tangents dq (K, B, N, 3D) likewise
+        B, N = q.shape[:2]
+        widths = [p0[0, 0].numel() for p0 in body0]
+        F_all = sum(widths)
+        blocks = []
+        for kind in by:
+            cols = [torch.zeros(D, B, N, w, dtype=x.dtype, device=x.device) if a is None
+                    else a.reshape(D, B, N, w) for a, w in zip(kind, widths, strict=True)]
+            blocks.append(torch.cat(cols, -1))
+        A = torch.cat(blocks, 0)                                  # (3D, B, N, F)
+        dall = torch.cat(dq, -1)                                  # (K, B, N, 3D)
+        flat = torch.empty(K, B, N, F_all, dtype=x.dtype, device=x.device)
+        for b in range(B):
+            flat[:, b] = torch.einsum("jnf,knj->knf", A[:, b].contiguous(),
+                                      dall[:, b].contiguous())
+        parts = flat.split(widths, -1)
+        dbody = type(body0)(*(t.contiguous().view(K, *p0.shape)
+                              for t, p0 in zip(parts, body0, strict=True)))
 
     def tail(q_, qd_, qdd_, d_, t_, body_):
         return outer(problem.assemble(q_, qd_, qdd_, d_, t_, body_))
