@@ -140,20 +140,35 @@ def test_descent_phase_lowers_the_cost_within_every_tolerance_and_batched_equals
     assert int(alone.iterations[0]) == int(on.iterations[1])
 
 
-def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase():
+def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase(monkeypatch):
     """With the descent phase on, a variant that the feasibility phase converges skips the
-    full phase; should no descent cycle be kept (here: a restoration budget of one
-    iteration, which never gets back within tolerance), its cost would never have been
-    seen, so it gets the full phase after all, from the same feasible motion: the motion
-    and status of the pipeline without the descent phase, plus the cycles' iterations."""
+    full phase; should no descent cycle be kept, its cost would never have been seen, so it
+    gets the full phase after all, from the same feasible motion: the motion and status of
+    the pipeline without the descent phase, plus the cycles' iterations.
+
+    No cycle is kept here because every cycle's step is NaN, which the phase takes as no
+    step (the restoration starts and ends at the feasible motion, at the same cost). A
+    restoration budget of one iteration used to stand in for that, but on some solver paths
+    one iteration does get back within tolerance, and the cycle is rightly kept."""
+    import importlib
+
     from torchgait.api import solve_phases
     from torchgait.model import load_skeleton
     from torchgait.solve.penalty import SolverSettings
 
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
     P = _small_problem(load_skeleton())
     x0 = initial_guess(P)
     off = solve_phases(P, x0, SolverSettings(descent_cycles=0))
+    steps = []
+
+    def nan_steps(problem, x, settings):
+        steps.append(x.shape[0])
+        return torch.full_like(x, float("nan"))
+
+    monkeypatch.setattr(gn, "cost_tangent_steps", nan_steps)
     late = solve_phases(P, x0, SolverSettings(descent_restore_iter=1))
+    assert steps, "the descent phase did not run"
     assert off.status == late.status == ["converged"]
     assert torch.equal(late.x, off.x)
     assert int(late.iterations[0]) > int(off.iterations[0])

@@ -313,6 +313,9 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
         sub = P.select(idx)
         x = res.x[idx]
         dx = cost_tangent_steps(sub, x, s)      # the pattern and colouring are cached
+        # a step that is not finite (a failed factorisation, say) is no step: that variant's
+        # restoration starts from its feasible motion, ends there, and the cycle is a miss
+        dx = torch.where(torch.isfinite(dx).all(-1, keepdim=True), dx, torch.zeros_like(dx))
         big = dx.abs().max(-1, keepdim=True).values.clamp(min=1e-300)
         dx = dx * (s.max_step / big).clamp(max=1.0)
         a = alpha[idx][:, None].to(x.device)

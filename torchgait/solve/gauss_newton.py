@@ -68,11 +68,11 @@ def _wide(J: torch.Tensor) -> torch.Tensor:
 
 def _structure_key(P) -> tuple:
     """What a residual vector's sparsity pattern depends on (not the bodies' sizes, the
-    slope, the targets or the weights)."""
+    slope, the targets or the weights; the UTP line's upper end moves the cost rows')."""
     s, sk = P.settings, P.skel
     return (sk.dof_names, sk.segment_names, sk.point_names, tuple(P.plan.stages),
             s.segments_per_stage, s.samples_per_segment, tuple(s.families), s.static_ends,
-            P.n_var, str(sk.dtype), str(sk.device))
+            s.utp_top, P.n_var, str(sk.dtype), str(sk.device))
 
 
 class _LSQ:
