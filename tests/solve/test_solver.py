@@ -333,6 +333,53 @@ def test_jacobian_pattern_does_not_depend_on_the_variant_that_finds_it(skel):
     assert torch.equal(pats[0], pats[1])
 
 
+def test_pattern_check_finds_a_missing_entry_and_the_pattern_is_the_dense_union(skel,
+                                                                                monkeypatch):
+    """`pattern_holds` accepts the structural pattern at a new point and rejects it with any
+    one entry taken out (the smallest entries of their rows included, and a whole row's);
+    and the pattern that `significant_pattern` builds from one dense Jacobian and the
+    checks at the other points equals the union of the significant entries of the dense
+    Jacobians at all of them."""
+    import importlib
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    from torchgait.solve.jacobian import compressed_jacobian
+
+    P = small_problem(skel, slopes=(0.1,))
+    x = initial_guess(P)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(1, dtype=torch.bool))
+    lam, rho = torch.zeros_like(r), torch.full((1,), 10.0, dtype=x.dtype)
+    fun = lambda ev: lsq.residual_of(P, ev, lam, rho, False)  # noqa: E731
+    eye = torch.eye(x.shape[1], dtype=x.dtype)
+    union = torch.zeros(0)
+    for seed in range(gn._PATTERN_POINTS):
+        xp = x + gn._PATTERN_NOISE * torch.randn(
+            x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype)
+        Jp = compressed_jacobian(P, xp, eye, fun)[1][:, 0].t().abs()
+        sig = (Jp > 1e-10 * Jp.amax(1, keepdim=True)) & (Jp > 1e-10 * Jp[Jp > 0].median())
+        union = sig if union.numel() == 0 else union | sig
+    xq = x + gn._PATTERN_NOISE * torch.randn(
+        x.shape, generator=torch.Generator().manual_seed(7), dtype=x.dtype)
+    assert gn.pattern_holds(P, xq, fun, union, seed=7)
+    rr, cc = union.nonzero(as_tuple=True)
+    Jq = compressed_jacobian(P, xq, eye, fun)[1][:, 0].t().abs()
+    rel = Jq[rr, cc] / Jq.amax(1)[rr]
+    order = rel.argsort()
+    some = torch.randint(0, len(rr), (5,), generator=torch.Generator().manual_seed(1))
+    for i in order[:5].tolist() + some.tolist():
+        less = union.clone()
+        less[rr[i], cc[i]] = False
+        assert not gn.pattern_holds(P, xq, fun, less, seed=7)
+    less = union.clone()
+    less[rr[order[0]]] = False
+    assert not gn.pattern_holds(P, xq, fun, less, seed=7)
+    assert torch.equal(gn.significant_pattern(P, x, fun), union)
+    # where a check fails, that point's dense Jacobian joins: the same union
+    monkeypatch.setattr(gn, "pattern_holds", lambda *a, **k: False)
+    assert torch.equal(gn.significant_pattern(P, x, fun), union)
+
+
 def test_kinematic_phase_reaches_millimetres(skel):
     Pk = small_problem(skel, settings=KIN)
     res = solve_batch_lm(Pk, initial_guess(Pk), SolverSettings(max_evals=120, max_inner=15))

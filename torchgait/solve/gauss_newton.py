@@ -48,6 +48,8 @@ _COLORINGS: dict = {}
 # this many random points, the guess plus this much noise (lever-scaled units)
 _PATTERN_POINTS = 3
 _PATTERN_NOISE = 0.05
+# an entry counts when above this share of its row's largest and of the median entry
+_PATTERN_SIGNIFICANT = 1e-10
 
 
 # the LM's normal equations, factorisations and steps are formed in this dtype whatever the
@@ -73,6 +75,85 @@ def _structure_key(P) -> tuple:
     return (sk.dof_names, sk.segment_names, sk.point_names, tuple(P.plan.stages),
             s.segments_per_stage, s.samples_per_segment, tuple(s.families), s.static_ends,
             s.utp_top, P.n_var, str(sk.dtype), str(sk.device))
+
+
+def pattern_holds(problem, x: torch.Tensor, outer, pattern: torch.Tensor, seed: int = 0,
+                  probes: int = 2, colors: torch.Tensor | None = None) -> bool:
+    """Whether the (M, n) bool pattern holds every significant entry of the Jacobian of
+    outer(problem.evaluate(x)) at x (1, n): every entry above _PATTERN_SIGNIFICANT of
+    max(its row's largest entry, the median entry).
+
+    The Jacobian compressed by the pattern's colouring and decompressed at the pattern's
+    entries, J_P, is compared with the exact directional derivatives J v along `probes`
+    Gaussian directions v (seeded by seed). An entry J_rc outside the pattern shows in
+    (J v - J_P v)_r as J_rc (v_c - v_c'), c' the pattern's column of c's colour in row r
+    (v_c' = 0 where there is none), so it is seen unless v_c and v_c' nearly coincide in
+    every probe. Rounding leaves up to about 1e-12 of the row's scale (the chain rule's
+    intermediate terms cancel), so a difference above a tenth of the bound (1e-11 of the
+    scale) counts as a miss; an entry at the bound then goes unseen only where
+    |v_c - v_c'| < 0.1 in both probes (0.3 %), a structural entry (1e-7 of its row's
+    largest and more on the gait patterns) practically never.
+
+    colors: pattern's greedy colouring, when the caller has it.
+    """
+    if colors is None:
+        colors = greedy_coloring(pattern)
+    n = x.shape[1]
+    seeds = torch.zeros(int(colors.max()) + 1, n, dtype=x.dtype, device=x.device)
+    seeds[colors, torch.arange(n, device=x.device)] = 1.0
+    Jc = compressed_jacobian(problem, x, seeds, outer)[1][:, 0]         # (K, M)
+    r, c = pattern.nonzero(as_tuple=True)
+    vals = Jc[colors[c], r]                                             # (nnz,)
+    v = torch.randn(probes, n, generator=torch.Generator().manual_seed(10_000 + seed),
+                    dtype=x.dtype).to(x.device)
+    Jv = compressed_jacobian(problem, x, v, outer)[1][:, 0]             # (probes, M)
+    JPv = torch.zeros_like(Jv).index_add_(1, r, vals * v[:, c])
+    a = vals.abs()
+    row_max = torch.zeros_like(Jv[0]).scatter_reduce_(0, r, a, "amax")
+    typical = a[a > 0].median()
+    bound = _PATTERN_SIGNIFICANT * torch.maximum(row_max, typical)
+    return bool(((Jv - JPv).abs() <= 0.1 * bound).all())
+
+
+def significant_pattern(problem, x: torch.Tensor, outer,
+                        points: int = _PATTERN_POINTS) -> torch.Tensor:
+    """(M, n) bool: the entries of the Jacobian of outer(problem.evaluate(.)) that are
+    significant (above _PATTERN_SIGNIFICANT of their row's largest and of the median entry)
+    at any of `points` random points around x (1, n) (x plus _PATTERN_NOISE Gaussian noise,
+    seeded 0, 1, ...).
+
+    The first point's dense Jacobian gives the entries; at each later point the pattern so
+    far is checked (`pattern_holds`: one coloured Jacobian and two directional derivatives,
+    a fifth of a dense Jacobian's time on the level walk) and that point's dense Jacobian is
+    formed only where it misses an entry. A float32 problem's rounding is above what the
+    check tells apart: each of its points gets a dense Jacobian.
+    """
+    eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
+    J, colors = torch.zeros(0), None
+    for seed in range(points):
+        xp = x + _PATTERN_NOISE * torch.randn(
+            x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype).to(x.device)
+        if J.numel() and torch.finfo(x.dtype).eps < 1e-15:
+            colors = greedy_coloring(J) if colors is None else colors
+            if pattern_holds(problem, xp, outer, J, seed, colors=colors):
+                continue
+            colors = None
+        # the dense Jacobian, by the pointwise chain rule along the unit vectors (all at
+        # once: in chunks, the body's derivatives would be found once per chunk)
+        Jp = compressed_jacobian(problem, xp, eye, outer)[1][:, 0].t().abs()
+        # entries that vanish in exact arithmetic (an outer knot gap seen through the equal
+        # control points of a static end, say, or a whole row that a static end holds at
+        # zero) come out as 0 or as 1e-17 depending on the point and the body; counting
+        # only the entries above 1e-10 of their row's largest and of the median entry, at
+        # any of a few random points, makes the pattern, and so the colouring and every
+        # Jacobian after it, the same whichever variant of the structure a process meets
+        # first (an entry left out adds at most that much to another column's entry of its
+        # colour)
+        typical = Jp[Jp > 0].median()
+        sig = (Jp > _PATTERN_SIGNIFICANT * Jp.amax(1, keepdim=True)) \
+            & (Jp > _PATTERN_SIGNIFICANT * typical)
+        J = sig if J.numel() == 0 else J | sig
+    return J
 
 
 class _LSQ:
@@ -133,12 +214,13 @@ class _LSQ:
         """(M, n) bool structural pattern of F for sub's residual layout (cached).
 
         The pattern of every cost term and every constraint row is found once per problem
-        structure (model topology, stage sequence, discretisation, families), from a dense
-        Jacobian of the unclamped rows (every inequality as if active), at random points,
-        under a tilted gravity (level gravity would hide entries that a slope variant has)
-        and with the full dynamics (inertia_scale 1), so that no structural entry is missed;
-        the phases of a solve (feasibility without cost, full with it) and later solves of
-        the same structure then reuse it.
+        structure (model topology, stage sequence, discretisation, families): the
+        significant entries of the unclamped rows' (every inequality as if active) Jacobian
+        at random points (`significant_pattern`), under a tilted gravity (level gravity
+        would hide entries that a slope variant has) and with the full dynamics
+        (inertia_scale 1), so that no structural entry is missed; the phases of a solve
+        (feasibility without cost, full with it) and later solves of the same structure
+        then reuse it.
         """
         key = _structure_key(sub)
         if key not in _PATTERNS:
@@ -148,27 +230,8 @@ class _LSQ:
                                  cost_weights={t: 1.0 for t in COST_TERMS})
             pat_problem = type(one)(one.skel, one.plan, one.gravity + tilt, one.x_init,
                                     one.x_final, one.mu, one.d_min, one.y_max, every_cost)
-            eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
             fun = lambda ev: self.residual_of(pat_problem, ev, lam[:1], rho[:1], False)  # noqa: E731
-            J = torch.zeros(0)
-            for seed in range(_PATTERN_POINTS):
-                xp = x[:1] + _PATTERN_NOISE * torch.randn(
-                    x[:1].shape, generator=torch.Generator().manual_seed(seed),
-                    dtype=x.dtype).to(x.device)
-                # the dense Jacobian, by the pointwise chain rule along the unit vectors (all at
-                # once: in chunks, the body's derivatives would be found once per chunk)
-                Jp = compressed_jacobian(pat_problem, xp, eye, fun)[1][:, 0].t().abs()
-                # entries that vanish in exact arithmetic (an outer knot gap seen through
-                # the equal control points of a static end, say, or a whole row that a
-                # static end holds at zero) come out as 0 or as 1e-17 depending on the
-                # point and the body; counting only the entries above 1e-10 of their row's
-                # largest and of the median entry, at any of a few random points, makes
-                # the pattern, and so the colouring and every Jacobian after it, the same
-                # whichever variant of the structure a process meets first (an entry left
-                # out adds at most that much to another column's entry of its colour)
-                typical = Jp[Jp > 0].median()
-                sig = (Jp > 1e-10 * Jp.amax(1, keepdim=True)) & (Jp > 1e-10 * typical)
-                J = sig if J.numel() == 0 else J | sig
+            J = significant_pattern(pat_problem, x[:1], fun)
             N, D = one.N, one.D
             widths = {"utp": 3 * N, "joint_acceleration": D * N, "total_time": 1}
             rows, start = {}, 0
