@@ -541,3 +541,18 @@ def test_descent_settings_are_validated():
         SolverSettings(descent_rtol=0.0)
     with pytest.raises(ValueError, match="descent_restore_iter = 0"):
         SolverSettings(descent_restore_iter=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_cho_solve_equals_torch_cholesky_solve(dtype):
+    """The LM's triangular-solve pair gives torch.cholesky_solve's result (the same two
+    triangular solves), for one and for many right-hand sides."""
+    from torchgait.solve.gauss_newton import _cho_solve
+
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(60, 60, generator=g, dtype=torch.float64)
+    L = torch.linalg.cholesky(A @ A.t() + 60 * torch.eye(60, dtype=torch.float64)).to(dtype)
+    for k in (1, 7, 61):
+        b = torch.randn(60, k, generator=g, dtype=torch.float64).to(dtype)
+        torch.testing.assert_close(_cho_solve(b, L), torch.cholesky_solve(b, L),
+                                   rtol=1e-12 if dtype == torch.float64 else 1e-5, atol=0)

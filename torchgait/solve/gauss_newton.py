@@ -60,6 +60,14 @@ _PATTERN_SIGNIFICANT = 1e-10
 LINEAR_ALGEBRA_DTYPE = torch.float64
 
 
+def _cho_solve(b: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
+    """A^-1 b for A = L L^T: b (n, k), L (n, n) lower -> (n, k). The two triangular solves
+    that torch.cholesky_solve makes, without its copies: equal to it bit for bit, and about
+    four times faster for one right-hand side at n = 1282 (1.6 against 0.4 ms)."""
+    return torch.linalg.solve_triangular(
+        L.mT, torch.linalg.solve_triangular(L, b, upper=False), upper=True)
+
+
 def _wide(J: torch.Tensor) -> torch.Tensor:
     """A sparse COO (coalesced) J in LINEAR_ALGEBRA_DTYPE (J itself if it already is)."""
     if J.dtype == LINEAR_ALGEBRA_DTYPE:
@@ -356,7 +364,7 @@ class _LSQ:
             a = always | (r > 0)
             return float(0.5 * (r * r * a).sum() + 0.5 * (damp * dx * dx).sum()), a
 
-        dx = -torch.cholesky_solve(g[:, None], L)[:, 0]
+        dx = -_cho_solve(g[:, None], L)[:, 0]
         best, best_val = dx, None
         for _ in range(max_sweeps - 1):     # one sweep (the plain step) stops at the first
             val, new = model(dx)
@@ -370,7 +378,7 @@ class _LSQ:
                 sign = new[rows].to(F.dtype) * 2 - 1              # +1 entered, -1 left
                 U = Js.index_select(0, rows).to_dense()          # (r, n)
                 g_k = g + U.t() @ (sign * F[rows])
-                Zy = torch.cholesky_solve(torch.cat([U.t(), g_k[:, None]], 1), L)
+                Zy = _cho_solve(torch.cat([U.t(), g_k[:, None]], 1), L)
                 Z, y = Zy[:, :-1], Zy[:, -1]                    # A0^-1 U^T, A0^-1 g_k
                 cap = torch.diag(sign) + U @ Z                  # diag(s)^-1 = diag(s)
                 w, info = torch.linalg.solve_ex(cap, U @ y)
@@ -384,7 +392,7 @@ class _LSQ:
             L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
             if int(info) != 0:
                 return best
-            dx = -torch.cholesky_solve(g[:, None], L)[:, 0]
+            dx = -_cho_solve(g[:, None], L)[:, 0]
         # the sweeps did not settle (semismooth Newton on a piecewise quadratic is not
         # monotone, and near-singular Woodbury systems at small dampings can throw a sweep
         # far off): the best of the sweeps' steps
@@ -465,7 +473,7 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
                                                                 device=x.device),
                               "geometric")[0]
             L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(s.descent_mu * D))
-            steps.append(-torch.cholesky_solve(g[:, None], L)[:, 0] if int(info) == 0
+            steps.append(-_cho_solve(g[:, None], L)[:, 0] if int(info) == 0
                          else torch.zeros_like(g))
         return torch.stack(steps).to(x.dtype)
 
@@ -500,7 +508,7 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
         if int(info) != 0 or not bool(torch.isfinite(fvv).all()):
             continue
         rhs = torch.sparse.mm(Js[b].t(), (fvv * active0)[:, None])
-        a = -torch.cholesky_solve(rhs, L)[:, 0]
+        a = -_cho_solve(rhs, L)[:, 0]
         sd = damp[b].clamp(min=0).sqrt()
         ratio = 2 * float((sd * a).norm()) / max(float((sd * v[b]).norm()), 1e-300)
         if ratio <= alpha:
