@@ -143,3 +143,8 @@ def test_coloring_is_the_greedy_one_on_random_patterns():
             nb = (pat[pat[:, j]].any(0)) & (torch.arange(n) < j)
             taken = set(c[nb].tolist())
             assert int(c[j]) == min(set(range(n + 1)) - taken)
+    # no entries at all, and empty rows and columns among full ones
+    assert torch.equal(greedy_coloring(torch.zeros(4, 3, dtype=torch.bool)),
+                       torch.zeros(3, dtype=torch.long))
+    pat = torch.tensor([[1, 0, 1, 0], [0, 0, 0, 0], [1, 0, 0, 1]], dtype=torch.bool)
+    assert greedy_coloring(pat).tolist() == [0, 0, 1, 1]

@@ -357,7 +357,8 @@ def test_pattern_check_finds_a_missing_entry_and_the_pattern_is_the_dense_union(
         xp = x + gn._PATTERN_NOISE * torch.randn(
             x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype)
         Jp = compressed_jacobian(P, xp, eye, fun)[1][:, 0].t().abs()
-        sig = (Jp > 1e-10 * Jp.amax(1, keepdim=True)) & (Jp > 1e-10 * Jp[Jp > 0].median())
+        eps = gn._PATTERN_SIGNIFICANT
+        sig = (Jp > eps * Jp.amax(1, keepdim=True)) & (Jp > eps * Jp[Jp > 0].median())
         union = sig if union.numel() == 0 else union | sig
     xq = x + gn._PATTERN_NOISE * torch.randn(
         x.shape, generator=torch.Generator().manual_seed(7), dtype=x.dtype)
@@ -375,9 +376,33 @@ def test_pattern_check_finds_a_missing_entry_and_the_pattern_is_the_dense_union(
     less[rr[order[0]]] = False
     assert not gn.pattern_holds(P, xq, fun, less, seed=7)
     assert torch.equal(gn.significant_pattern(P, x, fun), union)
-    # where a check fails, that point's dense Jacobian joins: the same union
-    monkeypatch.setattr(gn, "pattern_holds", lambda *a, **k: False)
-    assert torch.equal(gn.significant_pattern(P, x, fun), union)
+
+    # a row that is flat at the first point and not at a later one (a ramp that starts at
+    # the first point's value of one coordinate, where that value is the smallest of the
+    # points'): the check there must fail, and that point's dense entries join the union
+    xs = [x + gn._PATTERN_NOISE * torch.randn(
+        x.shape, generator=torch.Generator().manual_seed(k), dtype=x.dtype)
+        for k in range(gn._PATTERN_POINTS)]
+    qs = torch.stack([P.sample_state(xk)[0][0] for xk in xs])           # (points, N, D)
+    lowest = (qs[0] < qs[1:].amin(0)).nonzero()[0].tolist()
+    q0 = float(qs[0][tuple(lowest)])
+
+    def ramp(ev):
+        extra = torch.relu(ev.q[:, lowest[0], lowest[1]] - q0)[:, None]
+        return torch.cat([fun(ev), extra], 1)
+
+    dense = torch.zeros(0)
+    for xk in xs:
+        Jp = compressed_jacobian(P, xk, eye, ramp)[1][:, 0].t().abs()
+        sig = (Jp > eps * Jp.amax(1, keepdim=True)) & (Jp > eps * Jp[Jp > 0].median())
+        dense = sig if dense.numel() == 0 else dense | sig
+    assert bool(dense[-1].any())
+    seen = []
+    holds = gn.pattern_holds
+    monkeypatch.setattr(gn, "pattern_holds", lambda *a, **k: seen.append(holds(*a, **k))
+                        or seen[-1])
+    assert torch.equal(gn.significant_pattern(P, x, ramp), dense)
+    assert False in seen
 
 
 def test_kinematic_phase_reaches_millimetres(skel):
@@ -545,8 +570,8 @@ def test_descent_settings_are_validated():
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_cho_solve_equals_torch_cholesky_solve(dtype):
-    """The LM's triangular-solve pair gives torch.cholesky_solve's result (the same two
-    triangular solves), for one and for many right-hand sides."""
+    """The LM's triangular-solve pair gives torch.cholesky_solve's result bit for bit on the
+    CPU (the same two triangular solves), for one and for many right-hand sides."""
     from torchgait.solve.gauss_newton import _cho_solve
 
     g = torch.Generator().manual_seed(0)
@@ -554,5 +579,4 @@ def test_cho_solve_equals_torch_cholesky_solve(dtype):
     L = torch.linalg.cholesky(A @ A.t() + 60 * torch.eye(60, dtype=torch.float64)).to(dtype)
     for k in (1, 7, 61):
         b = torch.randn(60, k, generator=g, dtype=torch.float64).to(dtype)
-        torch.testing.assert_close(_cho_solve(b, L), torch.cholesky_solve(b, L),
-                                   rtol=1e-12 if dtype == torch.float64 else 1e-5, atol=0)
+        assert torch.equal(_cho_solve(b, L), torch.cholesky_solve(b, L))

@@ -13,7 +13,8 @@ accept / reject test; nothing is shared across the batch.
 The Jacobian is computed column-compressed: a control point only moves the samples of
 the four spline segments it spans, so columns whose row supports are disjoint share one
 forward-mode tangent (greedy column colouring of the structural pattern, found once per
-problem structure from dense Jacobians). This cuts the tangents from n (~1300) to 134 on
+problem structure from a dense Jacobian and checked at more points, `significant_pattern`).
+This cuts the tangents from n (~1300) to 134 on
 the paper's walk; solve/jacobian.py forms them (by default through the samples'
 coordinates, with written-out forward-mode kinematics).
 
@@ -62,8 +63,8 @@ LINEAR_ALGEBRA_DTYPE = torch.float64
 
 def _cho_solve(b: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     """A^-1 b for A = L L^T: b (n, k), L (n, n) lower -> (n, k). The two triangular solves
-    that torch.cholesky_solve makes, without its copies: equal to it bit for bit, and about
-    four times faster for one right-hand side at n = 1282 (1.6 against 0.4 ms)."""
+    that torch.cholesky_solve makes, without its copies: equal to it bit for bit on the CPU
+    (LAPACK's potrs is those two trsm calls), and about four times faster for one right-hand side at n = 1282 (1.6 against 0.4 ms)."""
     return torch.linalg.solve_triangular(
         L.mT, torch.linalg.solve_triangular(L, b, upper=False), upper=True)
 
@@ -86,10 +87,13 @@ def _structure_key(P) -> tuple:
 
 
 def pattern_holds(problem, x: torch.Tensor, outer, pattern: torch.Tensor, seed: int = 0,
-                  probes: int = 2, colors: torch.Tensor | None = None) -> bool:
+                  probes: int = 2, colors: torch.Tensor | None = None,
+                  typical: torch.Tensor | None = None) -> bool:
     """Whether the (M, n) bool pattern holds every significant entry of the Jacobian of
     outer(problem.evaluate(x)) at x (1, n): every entry above _PATTERN_SIGNIFICANT of
-    max(its row's largest entry, the median entry).
+    max(its row's largest entry, the median entry), the row's largest and the median taken
+    over the pattern's entries (the median no larger than `typical`, when given: the dense
+    Jacobian's median counts its entries of 1e-17 too).
 
     The Jacobian compressed by the pattern's colouring and decompressed at the pattern's
     entries, J_P, is compared with the exact directional derivatives J v along `probes`
@@ -99,8 +103,9 @@ def pattern_holds(problem, x: torch.Tensor, outer, pattern: torch.Tensor, seed: 
     every probe. Rounding leaves up to about 1e-12 of the row's scale (the chain rule's
     intermediate terms cancel), so a difference above a tenth of the bound (1e-11 of the
     scale) counts as a miss; an entry at the bound then goes unseen only where
-    |v_c - v_c'| < 0.1 in both probes (0.3 %), a structural entry (1e-7 of its row's
-    largest and more on the gait patterns) practically never.
+    |v_c - v_c'| (|v_c| without a partner) < 0.1 in both probes (0.3 to 0.6 %), a
+    structural entry (1e-7 of its row's largest and more on the gait patterns) practically
+    never. Not finite anywhere (an empty pattern's median, say): not held.
 
     colors: pattern's greedy colouring, when the caller has it.
     """
@@ -118,8 +123,10 @@ def pattern_holds(problem, x: torch.Tensor, outer, pattern: torch.Tensor, seed: 
     JPv = torch.zeros_like(Jv).index_add_(1, r, vals * v[:, c])
     a = vals.abs()
     row_max = torch.zeros_like(Jv[0]).scatter_reduce_(0, r, a, "amax")
-    typical = a[a > 0].median()
-    bound = _PATTERN_SIGNIFICANT * torch.maximum(row_max, typical)
+    med = a[a > 0].median()
+    if typical is not None:
+        med = torch.minimum(med, typical)
+    bound = _PATTERN_SIGNIFICANT * torch.maximum(row_max, med)
     return bool(((Jv - JPv).abs() <= 0.1 * bound).all())
 
 
@@ -133,17 +140,18 @@ def significant_pattern(problem, x: torch.Tensor, outer,
     The first point's dense Jacobian gives the entries; at each later point the pattern so
     far is checked (`pattern_holds`: one coloured Jacobian and two directional derivatives,
     a fifth of a dense Jacobian's time on the level walk) and that point's dense Jacobian is
-    formed only where it misses an entry. A float32 problem's rounding is above what the
-    check tells apart: each of its points gets a dense Jacobian.
+    formed only where it misses an entry (the smallest median of the dense Jacobians so far
+    caps the median the check scales by). Below float64 the rounding is above what the check tells
+    apart: each point gets a dense Jacobian.
     """
     eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
-    J, colors = torch.zeros(0), None
+    J, colors, typical = torch.zeros(0), None, None
     for seed in range(points):
         xp = x + _PATTERN_NOISE * torch.randn(
             x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype).to(x.device)
-        if J.numel() and torch.finfo(x.dtype).eps < 1e-15:
+        if J.numel() and x.dtype == torch.float64:
             colors = greedy_coloring(J) if colors is None else colors
-            if pattern_holds(problem, xp, outer, J, seed, colors=colors):
+            if pattern_holds(problem, xp, outer, J, seed, colors=colors, typical=typical):
                 continue
             colors = None
         # the dense Jacobian, by the pointwise chain rule along the unit vectors (all at
@@ -157,9 +165,10 @@ def significant_pattern(problem, x: torch.Tensor, outer,
         # Jacobian after it, the same whichever variant of the structure a process meets
         # first (an entry left out adds at most that much to another column's entry of its
         # colour)
-        typical = Jp[Jp > 0].median()
+        med = Jp[Jp > 0].median()
+        typical = med if typical is None else torch.minimum(typical, med)
         sig = (Jp > _PATTERN_SIGNIFICANT * Jp.amax(1, keepdim=True)) \
-            & (Jp > _PATTERN_SIGNIFICANT * typical)
+            & (Jp > _PATTERN_SIGNIFICANT * med)
         J = sig if J.numel() == 0 else J | sig
     return J
 
