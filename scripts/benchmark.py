@@ -16,8 +16,9 @@ torchgait's own check: converged = every family's max violation at the samples <
 tolerance. Peer per-gait time at B is extrapolated from the variants it ran (sequential
 solves scale linearly), and the table says so.
 
-Writes the markdown report (--out) and the raw numbers beside it (.json). Medians of
---repeats; the machine is noisy. --throughput adds the building blocks (one merit +
+Writes the markdown report (--out, a file name, checked before any solve) and the raw
+numbers beside it (.json; rewritten after every case with "complete": false, so an
+interrupted run keeps what it measured). Medians of --repeats; the machine is noisy. --throughput adds the building blocks (one merit +
 gradient, one coloured Jacobian) per B.
 """
 
@@ -407,6 +408,14 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
     args = ap.parse_args(argv)
+    out = Path(args.out)
+    # checked before any solve: a run of an hour must not end on an unwritable report
+    if out.is_dir():
+        ap.error(f"--out {args.out!r} is a directory: give the report's file name (the raw "
+                 f"numbers go beside it, with the suffix .json)")
+    if not out.parent.is_dir():
+        ap.error(f"--out {args.out!r}: the folder {str(out.parent)!r} does not exist")
+    raw = out.with_suffix(".json")
     if args.peers == ["none"]:
         args.peers = []
     for d in args.dtype:
@@ -426,10 +435,15 @@ def main(argv=None) -> int:
         return level_variants(args.config) if problem == "level" else \
             sweep_variants(Path(args.sweep_config), B)
 
+    def checkpoint():
+        # the raw numbers so far, after every case: an interrupted run keeps them
+        raw.write_text(json.dumps(dict(complete=False, rows=rows, peers=peers), indent=2,
+                                  default=str) + "\n")
+
     cases = [(p, B) for p in args.problems for B in ([1] if p == "level" else args.batches)]
     # one untimed solve first: imports, lazily built tables and allocator warm-up
     torchgait_solve(variants(*cases[0]), _DTYPES[args.dtype[0]], device, 1, 1)
-    rows, thr = [], []
+    rows, thr, peers = [], [], {}
     for dn in args.dtype:
         for problem, B in cases:
             if dn == "float32" and B > args.float32_max_batch:
@@ -445,13 +459,13 @@ def main(argv=None) -> int:
                       f"worst viol/tol {r['worst_violation_max']:.3g}, "
                       f"peak {r['peak_mib']:.0f} MiB", flush=True)
             rows.append(dict(problem=problem, dtype=dn, B=B, **_median_row(runs), runs=runs))
+            checkpoint()
             if args.throughput and problem == "sweep":
                 thr.append(dict(dtype=dn, B=B, **throughput(vs, _DTYPES[dn], device,
                                                             max(3, args.repeats), B <= 16)))
 
     from torchgait.solve.nlp import peer_available
 
-    peers = {}
     peer_B = max(args.batches)
     pvs = variants("sweep", peer_B)[:args.peer_variants]
     for name in args.peers:
@@ -462,6 +476,7 @@ def main(argv=None) -> int:
             continue
         print(f"peer {name}: {len(pvs)} variant(s), sequential", flush=True)
         peers[name] = {"runs": peer_solve(name, pvs, args.peer_max_iter, args.peer_max_time)}
+        checkpoint()
 
     from torchgait.solve.penalty import SolverSettings
 
@@ -482,12 +497,10 @@ def main(argv=None) -> int:
                 defaults=dict(vars(SolverSettings())), **_versions(),
                 notes=["No GPU was available to this run: `--device cuda` was not measured."]
                 if device.type == "cpu" else [])
-    out = Path(args.out)
+    raw.write_text(json.dumps(dict(complete=True, info=info, rows=rows, peers=peers,
+                                   throughput=thr), indent=2, default=str) + "\n")
     write_report(out, info, rows, peers, thr)
-    out.with_suffix(".json").write_text(json.dumps(dict(info=info, rows=rows, peers=peers,
-                                                        throughput=thr), indent=2,
-                                                   default=str) + "\n")
-    print(f"wrote {out} and {out.with_suffix('.json')}")
+    print(f"wrote {out} and {raw}")
     return 0
 
 

@@ -22,6 +22,7 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
                        "--peer-max-iter", "2", "--peer-max-time", "20", "--threads", "1",
                        "--out", str(out)]) == 0
     data = json.loads(out.with_suffix(".json").read_text())
+    assert data["complete"] is True
     assert [(r["problem"], r["B"]) for r in data["rows"]] == [("sweep", 1), ("sweep", 2)]
     assert all(r["wall_s"] > 0 and 0 <= r["converged"] <= r["B"] for r in data["rows"])
     # each row names its variants and their costs (the peers' rows carry theirs)
@@ -46,3 +47,33 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
 def test_sweep_grid_has_b_variants(bench):
     assert bench._grid(64) == (8, 8) and bench._grid(12) == (3, 4) and bench._grid(1) == (1, 1)
     assert len(bench.sweep_variants(ROOT / "configs" / "sweep_slope_stature.yaml", 4)) == 4
+
+
+def test_benchmark_refuses_an_out_it_cannot_write_before_solving(bench, tmp_path, capsys):
+    for bad, why in ((tmp_path, "is a directory"), (tmp_path / "no" / "B.md", "does not exist")):
+        with pytest.raises(SystemExit) as e:
+            bench.main(["--tiny", "--batches", "1", "--peers", "none", "--out", str(bad)])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert "--out" in err and why in err
+
+
+def test_an_interrupted_benchmark_keeps_the_cases_it_finished(bench, tmp_path, monkeypatch):
+    out = tmp_path / "B.md"
+    solve, calls = bench.torchgait_solve, []
+
+    def failing(*a, **k):       # the warm-up, B = 1, then B = 2 is interrupted
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return solve(*a, **k)
+
+    monkeypatch.setattr(bench, "torchgait_solve", failing)
+    with pytest.raises(KeyboardInterrupt):
+        bench.main(["--tiny", "--batches", "1,2", "--repeats", "1", "--max-evals", "2",
+                    "--max-iter", "2", "--dtype", "float64", "--problems", "sweep",
+                    "--peers", "none", "--threads", "1", "--out", str(out)])
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert data["complete"] is False
+    assert [(r["problem"], r["B"]) for r in data["rows"]] == [("sweep", 1)]
+    assert not out.exists()
