@@ -18,8 +18,8 @@ solves scale linearly), and the table says so.
 
 Writes the markdown report (--out, a file name, checked before any solve) and the raw
 numbers beside it (.json; rewritten after every case with "complete": false, so an
-interrupted run keeps what it measured). Medians of --repeats; the machine is noisy. --throughput adds the building blocks (one merit +
-gradient, one coloured Jacobian) per B.
+interrupted run keeps what it measured). Medians of --repeats; the machine is noisy.
+--throughput adds the building blocks (one merit + gradient, one coloured Jacobian) per B.
 """
 
 from __future__ import annotations

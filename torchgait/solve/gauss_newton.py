@@ -14,9 +14,9 @@ The Jacobian is computed column-compressed: a control point only moves the sampl
 the four spline segments it spans, so columns whose row supports are disjoint share one
 forward-mode tangent (greedy column colouring of the structural pattern, found once per
 problem structure from a dense Jacobian and checked at more points, `significant_pattern`).
-This cuts the tangents from n (~1300) to 134 on
-the paper's walk; solve/jacobian.py forms them (by default through the samples'
-coordinates, with written-out forward-mode kinematics).
+This cuts the tangents from n (~1300) to 134 on the paper's walk; solve/jacobian.py forms
+them (by default through the samples' coordinates, with the body's derivatives in closed
+form).
 
 The step (SolverSettings.lm_step): "hinge" is the Gauss-Newton step of F as it stands, in
 which an inequality row that is not violated now has a zero row (the clamp) and a step may
@@ -62,9 +62,11 @@ LINEAR_ALGEBRA_DTYPE = torch.float64
 
 
 def _cho_solve(b: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
-    """A^-1 b for A = L L^T: b (n, k), L (n, n) lower -> (n, k). The two triangular solves
-    that torch.cholesky_solve makes, without its copies: equal to it bit for bit on the CPU
-    (LAPACK's potrs is those two trsm calls), and about four times faster for one right-hand side at n = 1282 (1.6 against 0.4 ms)."""
+    """A^-1 b for A = L L^T: b (n, k), L (n, n) lower -> (n, k).
+
+    The two triangular solves that torch.cholesky_solve makes, without its copies: equal to
+    it bit for bit on the CPU (LAPACK's potrs is those two trsm calls), and about four times
+    faster for one right-hand side at n = 1282 (0.4 against 1.6 ms)."""
     return torch.linalg.solve_triangular(
         L.mT, torch.linalg.solve_triangular(L, b, upper=False), upper=True)
 
@@ -141,8 +143,8 @@ def significant_pattern(problem, x: torch.Tensor, outer,
     far is checked (`pattern_holds`: one coloured Jacobian and two directional derivatives,
     a fifth of a dense Jacobian's time on the level walk) and that point's dense Jacobian is
     formed only where it misses an entry (the smallest median of the dense Jacobians so far
-    caps the median the check scales by). Below float64 the rounding is above what the check tells
-    apart: each point gets a dense Jacobian.
+    caps the median the check scales by). Below float64 the rounding is above what the
+    check tells apart: each point gets a dense Jacobian.
     """
     eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
     J, colors, typical = torch.zeros(0), None, None
