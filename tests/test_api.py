@@ -186,3 +186,29 @@ def test_cost_utp_top_reaches_the_problem():
     assert P.settings.utp_top == "shoulders"
     assert P.sp3_frames == [int(sk.segment_frame[sk.segment_index(n)])
                             for n in ("upperarm_r", "upperarm_l")]
+
+
+def test_a_variant_solves_as_alone_whatever_the_bodies_of_its_batch():
+    """Each body gets its own variable scaling (GaitProblem.lever, (B, D)): a variant's guess
+    and solver path are the same in a batch of other statures as alone. While the batch's
+    first body scaled every variant, the taller variant's guess differed from its own by 0.1
+    in the scaled variables, and its path with it."""
+    from dataclasses import replace
+
+    from torchgait.api import solve_phases, solver_settings
+
+    variants = expand_variants(config_from_dict(TINY))
+    P = build_problem(variants)
+    x0 = initial_guess(P)
+    s = replace(solver_settings(variants[0].config), max_iter=12)
+    batch = solve_phases(P, x0, s)
+    tall = [v.params["stature"] for v in variants].index(1.9)
+    assert tall != 0
+    Q = build_problem([variants[tall]])
+    assert not torch.equal(P.lever[0], P.lever[tall])          # the two statures differ
+    assert torch.equal(Q.lever[0], P.lever[tall])
+    assert torch.equal(initial_guess(Q)[0], x0[tall])
+    alone = solve_phases(Q, initial_guess(Q), s)
+    assert torch.equal(alone.x[0], batch.x[tall])
+    assert int(alone.iterations[0]) == int(batch.iterations[tall])
+    assert alone.status[0] == batch.status[tall]

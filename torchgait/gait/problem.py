@@ -153,32 +153,40 @@ class BodyPieces(NamedTuple):
 
 
 def _lever_arms(skel: Skeleton) -> torch.Tensor:
-    """(D,) typical displacement [m] of the body's points per unit of each coordinate.
+    """(B, D) typical displacement [m] of each body's points per unit of each coordinate.
 
     For a revolute DOF: the mean distance from its joint centre to the points of the
-    segments it moves (COMs and foot points), at the neutral posture of body 0; 1 for
-    prismatic DOFs. Only used to scale the optimisation variables.
+    segments it moves (COMs and foot points), at the neutral posture of that body; 1 for
+    prismatic DOFs. Only used to scale the optimisation variables. Each body gets its own,
+    so that a variant's scaled variables, and with them its solver path, do not depend on
+    the other variants of its batch (they did while body 0's served the whole batch).
     """
-    q = torch.zeros(1, 1, skel.n_dof, dtype=skel.dtype, device=skel.device)
-    kin = forward_kinematics(skel.select([0]), q)
-    pos = torch.cat([kin.com_pos[0, 0], kin.point_pos[0, 0]])          # (S + P, 3)
     frame = torch.cat([skel.segment_frame, skel.point_frame]).tolist()
     parent = skel.dof_parent.tolist()
-    out = []
+    moved = []
     for d in range(skel.n_dof):
-        if int(skel.dof_type[d]) != 0:
-            out.append(1.0)
-            continue
-        moved = []
+        m = []
         for i, f in enumerate(frame):
             j = f
             while j != -1 and j != d:
                 j = parent[j]
             if j == d:
-                moved.append(i)
-        r = (pos[moved] - kin.frame_pos[0, 0, d]).norm(dim=-1)
-        out.append(max(float(r.mean()), 0.05))
-    return torch.tensor(out, dtype=skel.dtype)
+                m.append(i)
+        moved.append(m)
+    q = torch.zeros(1, 1, skel.n_dof, dtype=skel.dtype, device=skel.device)
+    rows = []
+    for b in range(skel.batch_size):
+        kin = forward_kinematics(skel.select([b]), q)
+        pos = torch.cat([kin.com_pos[0, 0], kin.point_pos[0, 0]])          # (S + P, 3)
+        out = []
+        for d in range(skel.n_dof):
+            if int(skel.dof_type[d]) != 0:
+                out.append(1.0)
+                continue
+            r = (pos[moved[d]] - kin.frame_pos[0, 0, d]).norm(dim=-1)
+            out.append(max(float(r.mean()), 0.05))
+        rows.append(out)
+    return torch.tensor(rows, dtype=skel.dtype)
 
 
 def softplus_inv(y: torch.Tensor) -> torch.Tensor:
@@ -239,7 +247,7 @@ class GaitProblem:
         self.n_free = self.n_ctrl - 4 if self.settings.static_ends == "exact" else self.n_ctrl
         self.n_var = self.D * self.n_free + self.G + 4
         self.lever = _lever_arms(self.skel).to(**opts) if self.settings.dof_scale == "lever" \
-            else torch.ones(self.D, **opts)
+            else torch.ones(self.B, self.D, **opts)
         # sample structure: stage index of every sample (the final instant is in the last stage)
         seg = torch.arange(self.n_seg).repeat_interleave(ns)
         self.sample_segment = torch.cat([seg, seg.new_tensor([self.n_seg - 1])]).to(skel.device)
@@ -266,13 +274,13 @@ class GaitProblem:
         if self.settings.static_ends == "exact":
             ctrl = torch.cat([ctrl[..., :3].mean(-1, keepdim=True), ctrl[..., 3:-3],
                               ctrl[..., -3:].mean(-1, keepdim=True)], -1)
-        free = ctrl * self.lever[:, None]
+        free = ctrl * self.lever[..., None]
         return torch.cat([free.flatten(1), z_s, z_o], -1)
 
     def unpack(self, x: torch.Tensor):
         """x (B, n_var) -> ctrl (B, D, n_ctrl), stage durations (B, G), outer gaps (B, 4)."""
         nc = self.D * self.n_free
-        ctrl = x[:, :nc].reshape(-1, self.D, self.n_free) / self.lever[:, None]
+        ctrl = x[:, :nc].reshape(-1, self.D, self.n_free) / self.lever[..., None]
         if self.settings.static_ends == "exact":
             ctrl = torch.cat([ctrl[..., :1].expand(-1, -1, 3), ctrl[..., 1:-1],
                               ctrl[..., -1:].expand(-1, -1, 3)], -1)
@@ -541,7 +549,7 @@ class GaitProblem:
         sub = GaitProblem(self.skel.select(index), self.plan, self.gravity[index],
                           self.x_init[index], self.x_final[index], self.mu[index],
                           self.d_min[index], self.y_max[index], self.settings)
-        # the variable scaling is the batch's, so that a design vector means the same motion
-        # in the sub-problem (it is computed from the first body of the batch)
-        sub.lever = self.lever
+        # each variant keeps its variable scaling, so that a design vector means the same
+        # motion in the sub-problem
+        sub.lever = self.lever[index]
         return sub
