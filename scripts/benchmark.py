@@ -85,7 +85,8 @@ def tiny_variants(B: int):
 
 # ----------------------------------------------------------------------------- measuring
 class PeakRSS:
-    """Peak resident memory (MiB) of this process while the block runs, above its start.
+    """Peak resident memory (MiB) of this process and its worker processes while the block
+    runs, above its start.
 
     Sampled every 20 ms from /proc (Linux); nan elsewhere. On CUDA, the peak allocated
     device memory instead.
@@ -96,11 +97,18 @@ class PeakRSS:
 
     @staticmethod
     def _rss() -> float:
-        try:
-            with open("/proc/self/statm") as f:
-                return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
-        except OSError:
-            return math.nan
+        """This process's resident set plus its worker processes' (--workers)."""
+        import multiprocessing
+
+        total = 0.0
+        for pid in ["self"] + [str(c.pid) for c in multiprocessing.active_children()]:
+            try:
+                with open(f"/proc/{pid}/statm") as f:
+                    total += int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+            except OSError:
+                if pid == "self":
+                    return math.nan         # not Linux; a worker that just ended counts 0
+        return total
 
     def __enter__(self):
         if self.device.type == "cuda":
@@ -132,20 +140,27 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
-def torchgait_solve(variants, dtype, device, max_evals, max_iter):
-    """One batched solve from the initial guess; returns a dict of its measurements."""
-    from torchgait.api import build_problem, solve_phases, solver_settings
+def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1):
+    """One batched solve from the initial guess; returns a dict of its measurements.
+    workers > 1: the batch on that many CPU processes (torchgait.api.solve_in_processes;
+    the wall time includes starting them)."""
+    from torchgait.api import build_problem, solve_in_processes, solve_phases, solver_settings
     from torchgait.gait.guess import initial_guess
 
     t0 = time.perf_counter()
-    P = build_problem(variants, device=device, dtype=dtype)
-    x0 = initial_guess(P)
     s = solver_settings(variants[0].config)
     s = replace(s, max_evals=min(s.max_evals, max_evals) if max_evals else s.max_evals,
                 max_iter=min(s.max_iter, max_iter) if max_iter else s.max_iter)
-    with PeakRSS(device) as mem:
-        res = solve_phases(P, x0, s)
-        _sync(device)
+    if workers > 1 and len(variants) > 1:
+        with PeakRSS(device) as mem:
+            sol = solve_in_processes(variants, workers, device=device, dtype=dtype, settings=s)
+        P, res = sol.problem, sol.result
+    else:
+        P = build_problem(variants, device=device, dtype=dtype)
+        x0 = initial_guess(P)
+        with PeakRSS(device) as mem:
+            res = solve_phases(P, x0, s)
+            _sync(device)
     wall = time.perf_counter() - t0
     worst = _worst_normalised(variants, res.x)
     return dict(wall_s=wall, per_gait_s=wall / P.B, iterations_median=_med(res.iterations),
@@ -155,8 +170,8 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter):
                 converged=sum(w <= 1.0 for w in worst), status=list(res.status),
                 cost_median=_med(res.cost), costs=res.cost.tolist(),
                 variants=[v.name for v in variants],
-                peak_mib=mem.peak_mib, settings=dict(inner=s.inner, max_evals=s.max_evals,
-                                                     max_iter=s.max_iter))
+                peak_mib=mem.peak_mib, workers=workers if len(variants) > 1 else 1,
+                settings=dict(inner=s.inner, max_evals=s.max_evals, max_iter=s.max_iter))
 
 
 def _med(t: torch.Tensor) -> float:
@@ -260,7 +275,10 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
     L = ["# torchgait benchmarks", "",
          f"Machine: {info['cpu']} ({info['cpu_count']} logical CPUs visible), "
          f"{info['machine']}, {info['os']}. Device: {info['device']}. "
-         f"torch {info['torch']} with {info['threads']} intra-op threads; "
+         f"torch {info['torch']} with {info['threads']} intra-op threads"
+         + (f" (torchgait's batches of B > 1 on {info['workers']} worker processes of "
+            f"{max(1, info['threads'] // info['workers'])} thread(s) each)"
+            if info.get("workers", 1) > 1 else "") + "; "
          f"Python {info['python']}; numpy {info['numpy']}; scipy {info['scipy']}; "
          f"cyipopt {info['cyipopt']}; Ipopt {info['ipopt']}.", "",
          f"Command: `{info['command']}` ({info['total_s'] / 60:.1f} min in all).", "",
@@ -272,7 +290,7 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
          "samples (torchgait's check, worst repeat); `worst viol.` is the median over the "
          "variants of the worst family's max violation divided by its tolerance (<= 1 is "
          "feasible); `cost` is the median weighted cost (the paper's UTP scale); peak memory "
-         "is the process's resident-set growth during the solve.", "",
+         "is the resident-set growth during the solve (the worker processes' included).", "",
          "## torchgait, batched", "",
          "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
          "evaluations (median / max) | worst viol. (median / max) | conv. | cost | peak MiB "
@@ -396,6 +414,9 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", type=_csv(str), default=["float64", "float32"])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="CPU processes per torchgait batch, the threads divided among them "
+                         "(1: the batch in this process)")
     ap.add_argument("--problems", type=_csv(str), default=["level", "sweep"])
     ap.add_argument("--peers", type=_csv(str), default=["ipopt", "slsqp"],
                     help="comma-separated peers (ipopt, slsqp), or none")
@@ -424,6 +445,9 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    if args.workers < 1 or (args.workers > 1 and device.type != "cpu"):
+        ap.error(f"--workers {args.workers}: allowed an integer >= 1, and 1 on a GPU "
+                 "(worker processes solve on the CPU)")
     if device.type == "cuda" and not torch.cuda.is_available():
         print("--device cuda: no CUDA device here (torch.cuda.is_available() is False)")
         return 2
@@ -452,7 +476,8 @@ def main(argv=None) -> int:
             runs = []
             n_rep = args.repeats_large if B >= args.large_batch else args.repeats
             for k in range(n_rep):
-                runs.append(torchgait_solve(vs, _DTYPES[dn], device, args.max_evals, args.max_iter))
+                runs.append(torchgait_solve(vs, _DTYPES[dn], device, args.max_evals, args.max_iter,
+                                            args.workers))
                 r = runs[-1]
                 print(f"torchgait {problem} {dn} B={B:3d} repeat {k}: {r['wall_s']:7.1f} s "
                       f"({r['per_gait_s']:6.2f} s/gait), converged {r['converged']}/{B}, "
@@ -484,7 +509,7 @@ def main(argv=None) -> int:
     cmd = "python scripts/benchmark.py " + " ".join(a if " " not in a else repr(a)
                                                      for a in (argv if argv is not None
                                                                else sys.argv[1:]))
-    info = dict(torch=torch.__version__, threads=torch.get_num_threads(),
+    info = dict(torch=torch.__version__, threads=torch.get_num_threads(), workers=args.workers,
                 machine=platform.machine(), cpu=_cpu_name(), cpu_count=os.cpu_count(),
                 os=platform.platform(terse=True), python=platform.python_version(),
                 device=str(device) if device.type == "cpu" else torch.cuda.get_device_name(device),

@@ -212,3 +212,50 @@ def test_a_variant_solves_as_alone_whatever_the_bodies_of_its_batch():
     assert torch.equal(alone.x[0], batch.x[tall])
     assert int(alone.iterations[0]) == int(batch.iterations[tall])
     assert alone.status[0] == batch.status[tall]
+
+
+def test_worker_processes_solve_each_variant_as_one_process_does():
+    """solve_in_processes: the batch in chunks on two spawned workers of one thread gives
+    every variant the motion, status and iteration count of the batch solved here on one
+    thread, and hands each chunk to on_chunk as it ends."""
+    from dataclasses import replace
+
+    from torchgait.api import solve_in_processes, solve_variants, solver_settings
+
+    variants = expand_variants(config_from_dict(TINY))
+    s = replace(solver_settings(variants[0].config), max_iter=12)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = solve_variants(variants, settings=s, workers=1)
+    finally:
+        torch.set_num_threads(threads)
+    seen = []
+    par = solve_in_processes(variants, 2, settings=s, threads=1,
+                             on_chunk=lambda idx, sol: seen.append((idx, sol)))
+    assert sorted(b for idx, _ in seen for b in idx) == list(range(4))
+    assert torch.equal(par.x0, one.x0)           # the guess is made in the workers too
+    assert torch.equal(par.result.x, one.result.x)
+    assert par.result.status == one.result.status
+    assert torch.equal(par.result.iterations, one.result.iterations)
+    assert all(torch.equal(par.result.violation[k], one.result.violation[k])
+               for k in one.result.violation)
+    for idx, sol in seen:                   # a chunk's Solution holds its own variants
+        assert sol.names == [variants[b].name for b in idx]
+        assert torch.equal(sol.result.x, one.result.x[idx])
+        assert sol.summary(0)["status"] == one.result.status[idx[0]]
+
+
+def test_workers_are_refused_on_a_gpu():
+    import pytest
+
+    from torchgait.config import ConfigError, with_overrides
+
+    cfg = config_from_dict(TINY)
+    with pytest.raises(ConfigError, match=r"run.workers = 2: worker processes solve on the CPU"):
+        config_from_dict({**TINY, "run": {"device": "cuda", "workers": 2}})
+    with pytest.raises(ConfigError, match=r"run.workers = 2"):
+        with_overrides(cfg, device="cuda:0", workers=2)
+    with pytest.raises(ConfigError, match=r"run.workers = 0"):
+        with_overrides(cfg, workers=0)
+    assert with_overrides(cfg, workers=3).run.workers == 3

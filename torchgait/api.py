@@ -160,18 +160,137 @@ class Solution:
 
 
 def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress=None,
-                   x0: torch.Tensor | None = None) -> Solution:
-    """Build, guess (or warm start) and solve one batch of variants."""
+                   x0: torch.Tensor | None = None, settings: SolverSettings | None = None,
+                   workers: int | None = None, on_chunk=None) -> Solution:
+    """Build, guess (or warm start) and solve one batch of variants.
+
+    settings: the solver's settings (None: the config's `solver:` section). workers: CPU
+    processes that solve the batch's variants side by side (None: the config's
+    `run.workers`; see `solve_in_processes`, which takes on_chunk too); 1 solves the batch
+    in this process, reporting each iteration to progress(event).
+    """
+    base = variants[0].config
+    workers = base.run.workers if workers is None else workers
+    if workers > 1 and len(variants) > 1:
+        return solve_in_processes(variants, workers, device=device, dtype=dtype, x0=x0,
+                                  settings=settings, on_chunk=on_chunk)
     t0 = time.perf_counter()
     P = build_problem(variants, device=device, dtype=dtype)
-    base = variants[0].config
     if x0 is None:
         x0 = initial_guess(P)
         ws = base.solver.warm_start
         if ws is not None:
             x0 = warm_start_x(P, ws)
-    res = solve_phases(P, x0, solver_settings(base), progress=progress)
+    res = solve_phases(P, x0, settings or solver_settings(base), progress=progress)
     return Solution(P, res, list(variants), x0, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------ worker processes
+def _worker_init(threads: int) -> None:
+    torch.set_num_threads(threads)
+
+
+def _solve_chunk(variants, device, dtype, x0, settings) -> tuple:
+    """In a worker process: (x0, SolveResult, wall s) of `variants`, on the CPU."""
+    sol = solve_variants(variants, device=device, dtype=dtype, x0=x0, settings=settings,
+                         workers=1)
+    return sol.x0.cpu(), sol.result, sol.wall_time
+
+
+def _chunks(B: int, workers: int) -> list[list[int]]:
+    """Contiguous chunks of the batch's indices: at least four per worker where B allows,
+    of at most four variants (a chunk runs until its slowest variant ends, so small chunks
+    balance the workers; a variant of a chunk costs about 6 % less than alone)."""
+    size = max(1, min(4, B // (4 * workers)))
+    return [list(range(i, min(i + size, B))) for i in range(0, B, size)]
+
+
+def _cat_results(parts: list, B: int):
+    """One SolveResult (B variants) from [(indices, SolveResult)] covering 0..B-1."""
+    order = [None] * B
+    for idx, r in parts:
+        for j, b in enumerate(idx):
+            order[b] = (r, j)
+
+    def cat(f):
+        return torch.stack([getattr(r, f)[j] for r, j in order])
+
+    keys = list(order[0][0].violation)
+    return SolveResult(cat("x"), [r.status[j] for r, j in order], cat("iterations"),
+                       cat("evaluations"), cat("outer"), cat("rho"),
+                       {k: torch.stack([r.violation[k][j] for r, j in order]) for k in keys},
+                       cat("cost"), 0.0, [e for _, r in parts for e in r.log])
+
+
+def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dtype=None,
+                       x0: torch.Tensor | None = None, settings: SolverSettings | None = None,
+                       threads: int | None = None, on_chunk=None) -> Solution:
+    """The batch's variants solved by `workers` CPU processes side by side.
+
+    The batch is cut into contiguous chunks (`_chunks`); each worker solves one chunk after
+    another as its own batch, torch on `threads` threads (None: this process's thread count
+    divided among the workers, at least 1). A variant's solve does not depend on its batch,
+    so every variant ends as it would in one process with that thread count; the thread
+    count does move the solver's path (BLAS's reductions round differently), so a batch on
+    2 workers of 1 thread can end differently from the same batch on 1 process of 2 threads.
+    On 2 cores, 2 workers of 1 thread solved four sweep variants in 0.79 of the time of one
+    process of 2 threads (docs/benchmark_notes.md).
+
+    on_chunk(indices, Solution): called here as each chunk ends (its Solution holds those
+    variants only), so a caller can keep them before the rest end. The returned Solution's
+    wall_time is the whole batch's; its result's log holds the chunks' iteration logs one
+    after another. An error in a worker is raised here, after the workers are stopped.
+    """
+    import multiprocessing
+    import queue
+
+    t0 = time.perf_counter()
+    device = torch.device(device or variants[0].config.run.device)
+    if device.type != "cpu":
+        raise ValueError(f"workers = {workers}: worker processes solve on the CPU only "
+                         f"(device {str(device)!r}); use workers = 1 on a GPU")
+    P = build_problem(variants, device=device, dtype=dtype)
+    # the guess (x0 None) is made in the workers, on their thread count, as it would be in
+    # one process of that many threads
+    chunks = _chunks(P.B, workers)
+    workers = min(workers, len(chunks))
+    threads = threads or max(1, torch.get_num_threads() // workers)
+    parts, starts, ended = [], [], queue.Queue()
+    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init,
+                                                     initargs=(threads,))
+    finished = False
+    try:
+        for idx in chunks:
+            pool.apply_async(_solve_chunk, ([variants[b] for b in idx], str(device),
+                                            P.skel.dtype, None if x0 is None else x0[idx].cpu(),
+                                            settings),
+                             callback=lambda out, idx=idx: ended.put((idx, out, None)),
+                             error_callback=lambda e, idx=idx: ended.put((idx, None, e)))
+        while len(parts) < len(chunks):
+            try:
+                idx, out, err = ended.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if err is not None:
+                raise err
+            x0_chunk, r, wall = out
+            parts.append((idx, r))
+            starts.append((idx, x0_chunk))
+            if on_chunk is not None:
+                on_chunk(idx, Solution(P.select(idx), replace(r, wall_time=wall),
+                                       [variants[b] for b in idx], x0_chunk, wall))
+        finished = True
+    finally:
+        # an error or an interrupt stops the workers at once; their chunks are lost, the
+        # chunks that ended were handed to on_chunk
+        pool.close() if finished else pool.terminate()
+        pool.join()
+    res = _cat_results(parts, P.B)
+    res.wall_time = time.perf_counter() - t0
+    x0 = torch.empty_like(res.x)
+    for idx, x in starts:
+        x0[idx] = x.to(x0)
+    return Solution(P, res, list(variants), x0, res.wall_time)
 
 
 KINEMATIC_FAMILIES = ("contact_height", "contact_slip", "contact_drift", "toe_target", "swing_clearance",

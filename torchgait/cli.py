@@ -157,12 +157,43 @@ def _done(out_dir: Path, name: str) -> dict | None:
     return s if s.get("status") == "converged" else None
 
 
+def _solve_batch_in_workers(cfg, batch, k, n_batches, rows, out_dir, args, tqdm):
+    """One batch on cfg.run.workers processes (`api.solve_in_processes`): each chunk's
+    variants are written as the chunk ends, so an interrupt keeps them. Returns an exit
+    code on error, else None."""
+    from .api import solve_in_processes
+    from .model import ModelError
+
+    bar = tqdm(total=len(batch), desc=f"batch {k + 1}/{n_batches} ({cfg.run.workers} workers)",
+               unit="variant", file=sys.stderr, dynamic_ncols=True) if tqdm else None
+    n_conv = [0]
+
+    def on_chunk(idx, sol):
+        for j, b in enumerate(idx):
+            rows[batch[b].name] = row = write_variant(sol, j, out_dir, batch[b].config,
+                                                      audit=args.audit)
+            n_conv[0] += row["status"] == "converged"
+        if bar is not None:
+            bar.update(len(idx))
+            bar.set_postfix(converged=n_conv[0], refresh=True)
+
+    try:
+        solve_in_processes(batch, cfg.run.workers, on_chunk=on_chunk)
+    except (ModelError, ValueError) as e:
+        return _err(str(e))
+    finally:
+        if bar is not None:
+            bar.close()
+    return None
+
+
 def cmd_solve(args) -> int:
     from .config import ConfigError, expand_variants, load_config, with_overrides
 
     try:
         cfg = load_config(args.config)
-        cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size)
+        cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
+                             workers=args.workers)
         variants = expand_variants(cfg)
     except ConfigError as e:
         return _err(str(e))
@@ -193,6 +224,11 @@ def cmd_solve(args) -> int:
     except ImportError:  # pragma: no cover - tqdm is a dependency
         tqdm = None
     for k, batch in enumerate(batches):
+        if cfg.run.workers > 1 and len(batch) > 1:
+            err = _solve_batch_in_workers(cfg, batch, k, len(batches), rows, out_dir, args, tqdm)
+            if err is not None:
+                return err
+            continue
         bar = tqdm(total=batch[0].config.solver.max_iter, desc=f"batch {k + 1}/{len(batches)}",
                    unit="it", file=sys.stderr, dynamic_ncols=True) if tqdm else None
 
@@ -255,7 +291,8 @@ def cmd_dataset(args) -> int:
     t0 = time.perf_counter()
     try:
         cfg = load_config(args.config)
-        cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size)
+        cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
+                             workers=args.workers)
         n_variants = len(expand_variants(cfg))
     except ConfigError as e:
         return _err(str(e))
@@ -377,6 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", help="cpu | cuda | cuda:N (overrides run.device)")
     s.add_argument("--dtype", choices=["float32", "float64"], help="overrides run.dtype")
     s.add_argument("--batch-size", type=int, help="variants per batched solve (run.batch_size)")
+    s.add_argument("--workers", type=int, help="CPU processes per batch, torch's threads "
+                   "divided among them (run.workers)")
     s.add_argument("--audit", action="store_true",
                    help="also integrate every constraint's violation over continuous time "
                    "(torchdiffeq) into summary.json (slow: ~10 s per variant)")
@@ -401,6 +440,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--dtype", choices=["float32", "float64"], help="overrides run.dtype")
     d.add_argument("--batch-size", type=int, help="variants per batched solve and per shard "
                    "(run.batch_size; may change between reruns)")
+    d.add_argument("--workers", type=int, help="CPU processes per batch with the local "
+                   "backend (run.workers; may change between reruns)")
     d.add_argument("--keep-shards", action="store_true",
                    help="keep DIR/shards after the merge (dataset.keep_shards)")
     d.add_argument("--overwrite", action="store_true",

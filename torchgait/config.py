@@ -21,7 +21,7 @@ dataclass field below. Sections and what they hold:
                     descent_* (the descent phase; descent_cycles 0 turns it off), penalty
                     schedule, cost_scale, budgets, warm_start
     output          rate_hz, usd (usda | usdc | none), plots, gif
-    run             dtype, device, batch_size
+    run             dtype, device, batch_size, workers (CPU processes per batch)
     dataset         backend (local | ray), ray_address, ray_num_cpus, keep_shards:
                     how `torchgait dataset` runs (not what it computes)
     sweep           {axis: [values]}: a grid of variants (see `expand_variants`)
@@ -264,11 +264,16 @@ class OutputSection:
 
 @dataclass(frozen=True)
 class RunSection:
-    """dtype: float32 | float64; device: cpu | cuda | cuda:N; batch_size: variants per solve."""
+    """dtype: float32 | float64; device: cpu | cuda | cuda:N; batch_size: variants per solve;
+    workers: CPU processes that solve a batch's variants side by side, torch's threads
+    divided among them (1: the batch in one process; see `api.solve_in_processes`). A
+    variant's result does not depend on its batch or its worker, but it does on torch's
+    thread count, which workers change."""
 
     dtype: str = "float64"
     device: str = "cpu"
     batch_size: int = 64
+    workers: int = 1
 
 
 @dataclass(frozen=True)
@@ -608,6 +613,7 @@ _SCHEMA: dict[str, Any] = {
         "dtype": _choice("float32", "float64"),
         "device": _device,
         "batch_size": _int(1),
+        "workers": _int(1),
     },
     "dataset": {
         "backend": _choice("local", "ray"),
@@ -824,8 +830,15 @@ def _build(data, ctx: _Ctx, *, path, default_name) -> RunConfig:
     model_path = None if model_file is None else _find_file(
         ctx, "model.file", model_file, lambda: [ctx.base_dir or Path.cwd(), REPO_CONFIGS],
         "a model YAML file")
+    _check_workers(ctx, sections["run"])
     return RunConfig(name=name, **sections, sweep=_sweep(ctx, data.get("sweep")), path=path,
                      model_path=model_path)
+
+
+def _check_workers(ctx, run: RunSection) -> None:
+    if run.workers > 1 and run.device != "cpu":
+        ctx.fail("run.workers", run.workers, f"worker processes solve on the CPU only; with "
+                 f"run.device = {run.device!r} use 1")
 
 
 # --------------------------------------------------------------------------- variants
@@ -918,10 +931,15 @@ def expand_variants(cfg: RunConfig) -> list[Variant]:
     return variants
 
 
-def with_overrides(cfg: RunConfig, *, device=None, dtype=None, batch_size=None,
+def with_overrides(cfg: RunConfig, *, device=None, dtype=None, batch_size=None, workers=None,
                    source="<command line>") -> RunConfig:
-    """cfg with CLI overrides of run.device / run.dtype / run.batch_size (None = keep)."""
+    """cfg with CLI overrides of run.device / run.dtype / run.batch_size / run.workers
+    (None = keep)."""
     ctx = _Ctx(source, None)
-    given = {"device": device, "dtype": dtype, "batch_size": batch_size}
+    given = {"device": device, "dtype": dtype, "batch_size": batch_size, "workers": workers}
     values = {k: _SCHEMA["run"][k](ctx, f"run.{k}", v) for k, v in given.items() if v is not None}
-    return replace(cfg, run=replace(cfg.run, **values)) if values else cfg
+    if not values:
+        return cfg
+    run = replace(cfg.run, **values)
+    _check_workers(ctx, run)
+    return replace(cfg, run=run)

@@ -127,11 +127,13 @@ def _sha256_file(path) -> str:
 def config_fingerprint(cfg) -> dict:
     """What decides the data: the config as plain data, less what only decides how it runs.
 
-    Left out: run.batch_size, the dataset section and output.usd / plots / gif. Files are
-    named by content (sha256), so moving the repository does not change the fingerprint.
+    Left out: run.batch_size, run.workers, the dataset section and output.usd / plots / gif.
+    Files are named by content (sha256), so moving the repository does not change the
+    fingerprint.
     """
     d = cfg.to_dict()
     d["run"].pop("batch_size", None)
+    d["run"].pop("workers", None)
     d.pop("dataset", None)
     for k in ("usd", "plots", "gif"):
         d["output"].pop(k, None)
@@ -285,8 +287,11 @@ def shard_paths(shard_dir: Path, shard: int) -> tuple[Path, Path]:
     return shard_dir / f"shard-{shard:05d}.h5", shard_dir / f"shard-{shard:05d}.json"
 
 
-def solve_shard(shard: int, variants: list, shard_dir, *, progress=None) -> dict:
+def solve_shard(shard: int, variants: list, shard_dir, *, progress=None,
+                workers: int | None = None) -> dict:
     """Solve one batch and write its shard (h5, then marker). Returns the marker's contents.
+
+    workers: CPU processes for the batch (None: the config's run.workers).
 
     A solve that raises (other than for bad model input) marks every variant of the batch
     `error` with the message: the dataset records it rather than stopping.
@@ -305,7 +310,7 @@ def solve_shard(shard: int, variants: list, shard_dir, *, progress=None) -> dict
     t0 = time.perf_counter()
     entries = []
     try:
-        sol = solve_variants(variants, progress=progress)
+        sol = solve_variants(variants, progress=progress, workers=workers)
     except ModelError:
         raise
     except Exception as e:  # noqa: BLE001 - recorded as data, status "error"

@@ -25,7 +25,7 @@ def _task(shard: int, variants: list, shard_dir: str) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    return solve_shard(shard, variants, shard_dir)
+    return solve_shard(shard, variants, shard_dir, workers=1)   # one CPU per task
 
 
 def _ray():
