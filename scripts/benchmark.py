@@ -164,6 +164,7 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1):
     wall = time.perf_counter() - t0
     worst = _worst_normalised(variants, res.x)
     return dict(wall_s=wall, per_gait_s=wall / P.B, iterations_median=_med(res.iterations),
+                iterations=res.iterations.tolist(),
                 iterations_max=int(res.iterations.max()),
                 evaluations_median=_med(res.evaluations), evaluations_max=int(res.evaluations.max()),
                 worst_violation_median=statistics.median(worst), worst_violation_max=max(worst),
@@ -258,7 +259,7 @@ def _median_row(runs: list[dict]) -> dict:
     row = {k: statistics.median(r[k] for r in runs) for k in keys}
     row["converged"] = min(r["converged"] for r in runs)  # the worst repeat: honest
     row["status"] = runs[0]["status"]
-    for k in ("costs", "variants"):
+    for k in ("costs", "variants", "iterations"):
         if k in runs[0]:
             row[k] = runs[0][k]
     row["settings"] = runs[0]["settings"]

@@ -113,6 +113,41 @@ def test_solve_writes_every_output_and_resumes(tmp_path, capsys):
     assert code2 == code
 
 
+def test_solve_on_worker_processes_writes_every_variant_as_one_process(tmp_path, capsys):
+    """`solve --workers 2`: every variant's results and summary, with the status and
+    iterations it gets in one process of the workers' thread count (1 here)."""
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(
+        "name: tiny\n"
+        "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
+        "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
+        "solver: {max_evals: 6, max_inner: 3, max_iter: 6}\n"
+        "output: {gif: false, plots: false, usd: none}\n"
+        "sweep: {slope: [0.0, 0.1], stature: [1.6, 1.9]}\n")
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        code1, _, _ = run(capsys, "solve", str(cfg), "--out", str(tmp_path / "one"))
+    finally:
+        torch.set_num_threads(threads)
+    code2, _, _ = run(capsys, "solve", str(cfg), "--out", str(tmp_path / "par"),
+                      "--workers", "2")
+    assert code1 == code2
+    names = sorted(p.name for p in (tmp_path / "one").iterdir() if p.is_dir())
+    assert len(names) == 4
+    assert sorted(p.name for p in (tmp_path / "par").iterdir() if p.is_dir()) == names
+    for n in names:
+        a = json.loads((tmp_path / "one" / n / "summary.json").read_text())
+        b = json.loads((tmp_path / "par" / n / "summary.json").read_text())
+        assert (a["status"], a["iterations"], a["cost"]) == (b["status"], b["iterations"], b["cost"])
+        qa = np.load(tmp_path / "one" / n / "results.npz")["q"]
+        assert np.array_equal(qa, np.load(tmp_path / "par" / n / "results.npz")["q"])
+    code, _, err = run(capsys, "solve", str(cfg), "--workers", "0", "--out", str(tmp_path / "x"))
+    assert code == EXIT_USAGE and "run.workers = 0" in err
+
+
 def test_progress_shows_a_feasible_violation_below_one():
     assert _progress_worst({"worst_violation": 0.9985}) == "0.999x tol"
     assert _progress_worst({"worst_violation": 1.0004}) == "1x tol"

@@ -233,8 +233,10 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     so every variant ends as it would in one process with that thread count; the thread
     count does move the solver's path (BLAS's reductions round differently), so a batch on
     2 workers of 1 thread can end differently from the same batch on 1 process of 2 threads.
-    On 2 cores, 2 workers of 1 thread solved four sweep variants in 0.79 of the time of one
-    process of 2 threads (docs/benchmark_notes.md).
+    On the 2-core benchmark machine, 2 workers of 1 thread took 0.88 to 0.94 of one 2-thread
+    process's time on four sweep variants (docs/benchmark_notes.md, last section): there two
+    single-thread processes slow each other down by about 1.3x, and torch's second thread
+    gains about as much. It has not been measured on a machine with more cores.
 
     on_chunk(indices, Solution): called here as each chunk ends (its Solution holds those
     variants only), so a caller can keep them before the rest end. The returned Solution's
@@ -304,10 +306,9 @@ def _tagged(progress, phase: str):
 
 
 def _phase_problem(P: GaitProblem, **changes) -> GaitProblem:
-    Q = GaitProblem(P.skel, P.plan, P.gravity, P.x_init, P.x_final, P.mu, P.d_min,
-                    P.y_max, replace(P.settings, **changes))
-    Q.lever = P.lever  # the same variable scaling: a design vector means the same motion
-    return Q
+    # the same variable scaling: a design vector means the same motion
+    return GaitProblem(P.skel, P.plan, P.gravity, P.x_init, P.x_final, P.mu, P.d_min,
+                       P.y_max, replace(P.settings, **changes), lever=P.lever)
 
 
 def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, progress=None):

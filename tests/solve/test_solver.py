@@ -580,3 +580,30 @@ def test_cho_solve_equals_torch_cholesky_solve(dtype):
     for k in (1, 7, 61):
         b = torch.randn(60, k, generator=g, dtype=torch.float64).to(dtype)
         assert torch.equal(_cho_solve(b, L), torch.cholesky_solve(b, L))
+
+
+def test_sparse_jacobian_in_chunks_equals_each_variant_alone(skel, monkeypatch):
+    """The LM's sparse Jacobians are formed JACOBIAN_CHUNK variants at a time: a batch of
+    six (two chunks of four and two) gives every variant the Jacobian and residuals it gets
+    alone, and the same as forming all six at once."""
+    import importlib
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    assert gn.JACOBIAN_CHUNK == 4
+    P = small_problem(skel, slopes=(0.0, 0.05, 0.1, 0.15, 0.2, 0.25))
+    x = initial_guess(P)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(6, dtype=torch.bool))
+    lam = torch.rand(r.shape, generator=torch.Generator().manual_seed(0), dtype=r.dtype)
+    rho = torch.logspace(1, 3, 6, dtype=torch.float64)
+    F, Js = lsq.sparse_jacobian(P, x, lam, rho)
+    assert len(Js) == 6
+    for b in range(6):
+        Fb, (Jb,) = lsq.sparse_jacobian(P.select([b]), x[b:b + 1], lam[b:b + 1], rho[b:b + 1])
+        assert torch.equal(F[b], Fb[0])
+        assert torch.equal(Js[b].indices(), Jb.indices())
+        assert torch.equal(Js[b].values(), Jb.values())
+    monkeypatch.setattr(gn, "JACOBIAN_CHUNK", 64)
+    F6, Js6 = lsq.sparse_jacobian(P, x, lam, rho)
+    assert torch.equal(F6, F)
+    assert all(torch.equal(a.values(), b.values()) for a, b in zip(Js6, Js, strict=True))

@@ -211,10 +211,13 @@ class GaitProblem:
         mu: (B,) friction coefficient; d_min: (B,) minimum stage duration [s];
         y_max: (B,) yaw moment bound [N m].
         settings: ProblemSettings.
+        lever: (B, D) variable scaling (None: each body's own lever arms, `_lever_arms`, or
+            ones with settings.dof_scale "none"); sub-problems and copies pass theirs on.
     """
 
     def __init__(self, skel: Skeleton, plan: SteppingPlan, gravity, x_init, x_final, mu, d_min,
-                 y_max, settings: ProblemSettings | None = None):
+                 y_max, settings: ProblemSettings | None = None, *,
+                 lever: torch.Tensor | None = None):
         self.settings = settings or ProblemSettings()
         self.plan = plan
         g = torch.as_tensor(gravity, dtype=skel.dtype, device=skel.device)
@@ -246,8 +249,12 @@ class GaitProblem:
         # are one variable each
         self.n_free = self.n_ctrl - 4 if self.settings.static_ends == "exact" else self.n_ctrl
         self.n_var = self.D * self.n_free + self.G + 4
-        self.lever = _lever_arms(self.skel).to(**opts) if self.settings.dof_scale == "lever" \
-            else torch.ones(self.B, self.D, **opts)
+        if lever is not None:           # a sub-problem's or a copy's: the variants' own
+            self.lever = lever.to(**opts)
+        elif self.settings.dof_scale == "lever":
+            self.lever = _lever_arms(self.skel).to(**opts)
+        else:
+            self.lever = torch.ones(self.B, self.D, **opts)
         # sample structure: stage index of every sample (the final instant is in the last stage)
         seg = torch.arange(self.n_seg).repeat_interleave(ns)
         self.sample_segment = torch.cat([seg, seg.new_tensor([self.n_seg - 1])]).to(skel.device)
@@ -538,18 +545,16 @@ class GaitProblem:
         def c(t):
             return t.to(device=sk.device, dtype=sk.dtype)
 
-        out = GaitProblem(sk, self.plan, c(self.gravity), c(self.x_init), c(self.x_final),
-                          c(self.mu), c(self.d_min), c(self.y_max), self.settings)
-        out.lever = c(self.lever)
-        return out
+        return GaitProblem(sk, self.plan, c(self.gravity), c(self.x_init), c(self.x_final),
+                           c(self.mu), c(self.d_min), c(self.y_max), self.settings,
+                           lever=c(self.lever))
 
     def select(self, index) -> GaitProblem:
         """The sub-problem of variants `index` (list of ints)."""
         index = list(index)
-        sub = GaitProblem(self.skel.select(index), self.plan, self.gravity[index],
-                          self.x_init[index], self.x_final[index], self.mu[index],
-                          self.d_min[index], self.y_max[index], self.settings)
         # each variant keeps its variable scaling, so that a design vector means the same
         # motion in the sub-problem
-        sub.lever = self.lever[index]
-        return sub
+        return GaitProblem(self.skel.select(index), self.plan, self.gravity[index],
+                           self.x_init[index], self.x_final[index], self.mu[index],
+                           self.d_min[index], self.y_max[index], self.settings,
+                           lever=self.lever[index])

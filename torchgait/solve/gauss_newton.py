@@ -51,6 +51,8 @@ _PATTERN_POINTS = 3
 _PATTERN_NOISE = 0.05
 # an entry counts when above this share of its row's largest and of the median entry
 _PATTERN_SIGNIFICANT = 1e-10
+# the LM's sparse Jacobians are formed this many variants at a time (`_LSQ.sparse_jacobian`)
+JACOBIAN_CHUNK = 4
 
 
 # the LM's normal equations, factorisations and steps are formed in this dtype whatever the
@@ -248,7 +250,8 @@ class _LSQ:
             every_cost = replace(one.settings, inertia_scale=1.0,
                                  cost_weights={t: 1.0 for t in COST_TERMS})
             pat_problem = type(one)(one.skel, one.plan, one.gravity + tilt, one.x_init,
-                                    one.x_final, one.mu, one.d_min, one.y_max, every_cost)
+                                    one.x_final, one.mu, one.d_min, one.y_max, every_cost,
+                                    lever=one.lever)
             fun = lambda ev: self.residual_of(pat_problem, ev, lam[:1], rho[:1], False)  # noqa: E731
             J = significant_pattern(pat_problem, x[:1], fun)
             N, D = one.N, one.D
@@ -290,7 +293,24 @@ class _LSQ:
 
     def sparse_jacobian(self, sub, x, lam, rho, clamp: bool = True):
         """F (B, M) and, per variant, J (M, n) as a coalesced sparse COO tensor; clamp as in
-        `residual`. J has under 1 % nonzeros."""
+        `residual`. J has under 1 % nonzeros.
+
+        Formed JACOBIAN_CHUNK variants at a time: the compressed Jacobian and the forward
+        mode's intermediates grow with B (K x B x M, 540 MB for 64 variants of the paper's
+        walk), and a batch's variants are independent, so chunks give each variant the same
+        Jacobian with a small working set."""
+        B, c = x.shape[0], JACOBIAN_CHUNK
+        if B <= c:
+            return self._sparse_chunk(sub, x, lam, rho, clamp)
+        F, Js = [], []
+        for i in range(0, B, c):
+            f, j = self._sparse_chunk(sub.select(range(i, min(i + c, B))), x[i:i + c],
+                                      lam[i:i + c], rho[i:i + c], clamp)
+            F.append(f)
+            Js += j
+        return torch.cat(F), Js
+
+    def _sparse_chunk(self, sub, x, lam, rho, clamp: bool):
         F, Jc = self._compressed(sub, x, lam, rho, clamp)
         r, c = self.nz_rows, self.nz_cols
         vals = Jc[self.colors[c], :, r]                          # (nnz, B)

@@ -114,8 +114,7 @@ class GaitNLP:
             P = self.P
             tilt = torch.tensor([[0.3, 0.2, 0.0]], dtype=self.dtype, device=self.device)
             Pt = type(P)(P.skel, P.plan, P.gravity + tilt, P.x_init, P.x_final, P.mu, P.d_min,
-                         P.y_max, P.settings)
-            Pt.lever = P.lever
+                         P.y_max, P.settings, lever=P.lever)
             fn = self._residual_fn(Pt)
             x0 = initial_guess(P)[0]
             gen = torch.Generator().manual_seed(0)
