@@ -606,6 +606,9 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             JtJ = torch.stack([a for a, _ in normal])
             g = torch.stack([b for _, b in normal])
             g = g[..., None]
+            # the per-variant matrices go once stacked (64 of n x n are 841 MB); the stack
+            # stays, since damping_scale's means over its strided diagonals round as they do
+            del normal
         evals[ii] += (~chord).long()
         f0 = (F * F).sum(-1)
         D = damping_scale(JtJ.diagonal(dim1=1, dim2=2), vcur[ii], s.lm_damping,
