@@ -74,17 +74,23 @@ def test_model_bad_file(tmp_path, capsys):
     assert code == EXIT_USAGE and "segments" in err
 
 
-def test_solve_writes_every_output_and_resumes(tmp_path, capsys):
-    from check_results import check
-
+def _tiny_config(tmp_path, output: str, sweep: str):
+    """A one-step walk on a coarse spline with a few solver iterations, as tiny.yaml."""
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(
         "name: tiny\n"
         "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
         "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
         "solver: {max_evals: 6, max_inner: 3, max_iter: 6}\n"
-        "output: {gif: false}\n"
-        "sweep: {slope: [0.0, 0.1]}\n")
+        f"output: {output}\n"
+        f"sweep: {sweep}\n")
+    return cfg
+
+
+def test_solve_writes_every_output_and_resumes(tmp_path, capsys):
+    from check_results import check
+
+    cfg = _tiny_config(tmp_path, "{gif: false}", "{slope: [0.0, 0.1]}")
     out = tmp_path / "out"
     code, stdout, err = run(capsys, "solve", str(cfg), "--out", str(out))
     assert code in (0, 1)
@@ -116,14 +122,8 @@ def test_solve_writes_every_output_and_resumes(tmp_path, capsys):
 def test_solve_on_worker_processes_writes_every_variant_as_one_process(tmp_path, capsys):
     """`solve --workers 2`: every variant's results and summary, with the status and
     iterations it gets in one process of the workers' thread count (1 here)."""
-    cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(
-        "name: tiny\n"
-        "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
-        "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
-        "solver: {max_evals: 6, max_inner: 3, max_iter: 6}\n"
-        "output: {gif: false, plots: false, usd: none}\n"
-        "sweep: {slope: [0.0, 0.1], stature: [1.6, 1.9]}\n")
+    cfg = _tiny_config(tmp_path, "{gif: false, plots: false, usd: none}",
+                       "{slope: [0.0, 0.1], stature: [1.6, 1.9]}")
     import torch
 
     threads = torch.get_num_threads()

@@ -206,9 +206,9 @@ def _chunks(B: int, workers: int) -> list[list[int]]:
 
 
 def _cat_results(parts: list, B: int):
-    """One SolveResult (B variants) from [(indices, SolveResult)] covering 0..B-1."""
+    """One SolveResult (B variants) from [(indices, x0, SolveResult)] covering 0..B-1."""
     order = [None] * B
-    for idx, r in parts:
+    for idx, _, r in parts:
         for j, b in enumerate(idx):
             order[b] = (r, j)
 
@@ -219,7 +219,7 @@ def _cat_results(parts: list, B: int):
     return SolveResult(cat("x"), [r.status[j] for r, j in order], cat("iterations"),
                        cat("evaluations"), cat("outer"), cat("rho"),
                        {k: torch.stack([r.violation[k][j] for r, j in order]) for k in keys},
-                       cat("cost"), 0.0, [e for _, r in parts for e in r.log])
+                       cat("cost"), 0.0, [e for _, _, r in parts for e in r.log])
 
 
 def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dtype=None,
@@ -257,7 +257,7 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     chunks = _chunks(P.B, workers)
     workers = min(workers, len(chunks))
     threads = threads or max(1, torch.get_num_threads() // workers)
-    parts, starts, ended = [], [], queue.Queue()
+    parts, ended = [], queue.Queue()
     pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init,
                                                      initargs=(threads,))
     finished = False
@@ -276,8 +276,7 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
             if err is not None:
                 raise err
             x0_chunk, r, wall = out
-            parts.append((idx, r))
-            starts.append((idx, x0_chunk))
+            parts.append((idx, x0_chunk, r))
             if on_chunk is not None:
                 on_chunk(idx, Solution(P.select(idx), replace(r, wall_time=wall),
                                        [variants[b] for b in idx], x0_chunk, wall))
@@ -290,7 +289,7 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     res = _cat_results(parts, P.B)
     res.wall_time = time.perf_counter() - t0
     x0 = torch.empty_like(res.x)
-    for idx, x in starts:
+    for idx, x, _ in parts:
         x0[idx] = x.to(x0)
     return Solution(P, res, list(variants), x0, res.wall_time)
 
