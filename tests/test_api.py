@@ -147,10 +147,11 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase(monkeypatch):
     the pipeline without the descent phase, plus the cycles' iterations.
 
     No cycle is kept here because every cycle's step is NaN, which the phase takes as no
-    step (the restoration starts and ends at the feasible motion, at the same cost). A
-    restoration budget of one iteration used to stand in for that, but on some solver paths
-    one iteration does get back within tolerance, and the cycle is rightly kept."""
+    step (the restoration starts at the feasible motion), and every restoration is reported
+    short of tolerance. (A restoration from the feasible motion may well lower the cost
+    within tolerance, and that cycle would rightly be kept.)"""
     import importlib
+    from dataclasses import replace
 
     from torchgait.api import solve_phases
     from torchgait.model import load_skeleton
@@ -160,14 +161,25 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase(monkeypatch):
     P = _small_problem(load_skeleton())
     x0 = initial_guess(P)
     off = solve_phases(P, x0, SolverSettings(descent_cycles=0))
-    steps = []
+    steps, restorations = [], []
 
     def nan_steps(problem, x, settings):
         steps.append(x.shape[0])
         return torch.full_like(x, float("nan"))
 
+    lm = gn.solve_batch_lm
+
+    def short_restorations(problem, x, settings, progress=None):
+        res = lm(problem, x, settings, progress)
+        if settings.feasible_stop:          # the descent's restorations alone
+            restorations.append(res.status)
+            res = replace(res, status=["max_iter"] * len(res.status))
+        return res
+
     monkeypatch.setattr(gn, "cost_tangent_steps", nan_steps)
+    monkeypatch.setattr(gn, "solve_batch_lm", short_restorations)
     late = solve_phases(P, x0, SolverSettings(descent_restore_iter=1))
+    assert restorations, "no restoration ran"
     assert steps, "the descent phase did not run"
     assert off.status == late.status == ["converged"]
     assert torch.equal(late.x, off.x)

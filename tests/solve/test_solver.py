@@ -11,7 +11,7 @@ from torchgait.gait.guess import initial_guess
 from torchgait.gait.problem import GaitProblem, ProblemSettings
 from torchgait.gait.stepping import make_plan, walk_stages
 from torchgait.model import load_skeleton
-from torchgait.solve.gauss_newton import _LSQ, damping_scale, solve_batch_lm
+from torchgait.solve.gauss_newton import _LSQ, _line_min, damping_scale, solve_batch_lm
 from torchgait.solve.lbfgs import History, armijo_search
 from torchgait.solve.penalty import SolverSettings, _Merit, solve_batch
 
@@ -451,27 +451,60 @@ def _random_lsq(seed, n_always, damping):
     return J, J.to_sparse().coalesce(), F, always, damp
 
 
-def test_unsettled_active_set_sweeps_return_their_best_step():
-    """With few always-active rows and almost no damping the semismooth Newton sweeps are
-    not monotone: cut off before they settle, the last sweep's step can be worse than the
-    plain Gauss-Newton step (before this was handled: 142 of 400 such problems x 4 budgets). The
-    step returned is the best of the sweeps', never worse than the plain one."""
-    worse_last = 0
+def test_active_set_sweeps_descend_the_model_monotonically():
+    """With few always-active rows and almost no damping, full semismooth Newton steps are
+    not monotone: the Newton point of the set active at the plain Gauss-Newton step lies
+    above that step's model value for some of these problems (the case is real, checked
+    below). The sweeps' exact line search makes each sweep's point no higher than the
+    last: cut off after k sweeps, the step's model value falls with k, never above the
+    plain step's, and with enough sweeps it is the model's minimum (zero gradient)."""
+    worse_newton = 0
     for seed in range(100):
         J, Js, F, always, damp = _random_lsq(seed, n_always=4, damping=1e-6)
         JtJ, gr = _LSQ.masked_normal(Js, always | (F > 0), F)
         one = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=1)
-        val_one = _model(J, F, always, damp, one)[0]
-        for k in range(2, 6):
+        last = _model(J, F, always, damp, one)[0]
+        for k in range(2, 8):
             dk = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=k)
-            assert _model(J, F, always, damp, dk)[0] <= val_one + 1e-12, (seed, k)
-        # the case is real: one more sweep by a fresh solve (no best-of) ends above the
-        # plain step for some of these
+            val = _model(J, F, always, damp, dk)[0]
+            assert val <= last * (1 + 1e-12) + 1e-15, (seed, k)
+            last = val
+        dx = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=100)
+        grad = _model(J, F, always, damp, dx)[1]
+        assert grad.abs().max() < 1e-8 * max(1.0, float(F.abs().max())), seed
+        # one full Newton step from the plain step, by a fresh solve
         active = always | (F + J @ one > 0)
         A = J[active]
-        dx = -torch.linalg.solve(A.T @ A + torch.diag(damp), A.T @ F[active])
-        worse_last += _model(J, F, always, damp, dx)[0] > val_one + 1e-12
-    assert worse_last > 0
+        nt = -torch.linalg.solve(A.T @ A + torch.diag(damp), A.T @ F[active])
+        worse_newton += _model(J, F, always, damp, nt)[0] > _model(J, F, always, damp, one)[0]
+    assert worse_newton > 0
+
+
+def test_line_min_finds_the_minimum_along_the_line():
+    """`_line_min` against a fine grid of the piecewise quadratic phi(t) on [0, 1]."""
+    for seed in range(30):
+        J, Js, F, always, damp = _random_lsq(seed, n_always=5, damping=1e-1)
+        g = torch.Generator().manual_seed(100 + seed)
+        dx = torch.randn(J.shape[1], generator=g, dtype=torch.float64) * 0.3
+        p = torch.randn(J.shape[1], generator=g, dtype=torch.float64)
+        r, Jp = F + J @ dx, J @ p
+
+        def phi(t):
+            return _model(J, F, always, damp, dx + t * p)[0]
+
+        t = _line_min(r, Jp, dx, p, damp, always)
+        assert 0.0 <= t <= 1.0
+        grid = torch.linspace(0, 1, 4001, dtype=torch.float64)
+        best = min(float(phi(float(u))) for u in grid)
+        assert float(phi(t)) <= best + 1e-12 * max(1.0, abs(best)), seed
+        # first-order condition: phi'(t) = 0 inside, <= 0 at t = 1, >= 0 at t = 0
+        d = float(_model(J, F, always, damp, dx + t * p)[1] @ p)
+        if 0 < t < 1:
+            assert abs(d) < 1e-9 * max(1.0, float(Jp.norm() ** 2)), (seed, t, d)
+        elif t == 1:
+            assert d <= 1e-9
+        else:
+            assert d >= -1e-9
 
 
 @pytest.mark.parametrize("low_rank", [0, 256])

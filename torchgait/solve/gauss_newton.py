@@ -362,81 +362,136 @@ class _LSQ:
     def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256,
                         Jcsr=None):
         """The minimiser of the damped piecewise-quadratic model
-            0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx,
+            m(dx) = 0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx,
         A(dx) = always-active rows and the inequality rows with F + J dx > 0, by semismooth
-        Newton sweeps from the current active set (each sweep: one linear solve with the
-        rows active at the previous sweep's step). Unlike the plain Gauss-Newton step, it
-        sees an inequality the step would newly violate (a swing foot pushed below the
-        ground while the landing foot is pulled down, say).
+        Newton sweeps with an exact line search. Unlike the plain Gauss-Newton step, it sees
+        an inequality the step would newly violate (a swing foot pushed below the ground
+        while the landing foot is pulled down, say).
 
-        A sweep changes the normal matrix by the few rows that enter or leave the active
-        set, so it is solved with the first sweep's Cholesky factor L and the Sherman-
-        Morrison-Woodbury identity over the r rows U that differ from the first sweep's set
-        (signs S: +1 entered, -1 left): with Z = A0^-1 U^T and y = A0^-1 g_k (one
-        Cholesky solve with r + 1 right-hand sides),
-            dx = -(y - Z w),   (S + U Z) w = U y,
-        an r x r system, against a new factorisation of the n x n matrix. (The same in
-        triangular solves, W = L^-1 U^T, cap S + W^T W, is cheaper but lost the model's
-        minimum by orders of magnitude at the small dampings of the level walk's stall, a
-        row leaving the set making S + U Z nearly singular.) Past `low_rank` such rows the
-        matrix is formed and factorised afresh (the updated normal equations, as
-        `weighted_normal` adds and removes rows).
+        m is convex and C1 (strongly convex for damp > 0), and on each active set A it is
+        the quadratic q_A whose minimiser (the Newton point) solves
+        (J_A^T J_A + damp) dx = -J_A^T F_A. A sweep takes the Newton point of the set
+        active at the current dx; m and q_A agree there to first order, so the Newton
+        point's direction descends m, and the sweep moves to the minimum of m along it in
+        [0, 1] (`_line_min`, exact: m is a piecewise quadratic along a line). The sweeps
+        end at a Newton point that keeps its own active set (m's minimiser), or after
+        max_sweeps linear solves at the last (and lowest) point. Without the line search
+        (full Newton steps) the sweeps are not monotone: on 47 steps of
+        the level walk a fifth of them came back more than twice the model's minimum
+        (up to 2e4 times it, 7 above m(0)), and two mathematically equal ways of solving
+        for the Newton point returned steps up to 1e3 apart in m; with it and 20 sweeps,
+        all 47 are within 1.2e-4 of the minimum (docs/benchmark_notes.md).
+
+        The Newton points come from the first set's Cholesky factor L (A0 = J_0^T J_0 +
+        damp) by the Sherman-Morrison-Woodbury identity over the r rows U that differ from
+        the first set (signs S: +1 entered, -1 left): with Z = A0^-1 U^T,
+            y = A0^-1 g + Z (S F_U),   (S + U Z) w = U y,   dx = -(y - Z w),
+        an r x r system. The columns of Z are kept across the sweeps, so a sweep solves
+        with L only for the rows that changed for the first time. (The same in triangular
+        solves, W = L^-1 U^T, cap S + W^T W, is cheaper but lost the model's minimum by
+        orders of magnitude at the small dampings of the level walk's stall, a row leaving
+        the set making S + U Z nearly singular.) Past `low_rank` such rows, or where the
+        small system fails, the matrix is formed and factorised afresh (the updated normal
+        equations, as `weighted_normal` adds and removes rows).
 
         Js: (M, n) sparse COO J of the unclamped rows (Jcsr: the same as CSR, for the
         products J dx; converted here when not given); F: (M,) unclamped rows; always:
         (M,) bool; JtJ (n, n), g (n,): the normal equations of the rows active at dx = 0;
-        damp: (n,). Returns dx (n,): the minimiser when the sweeps settle within
-        max_sweeps, else the sweep step of lowest model value; zeros when the matrix is not
-        positive definite.
+        damp: (n,). max_sweeps 1: the plain Gauss-Newton step of the rows active at 0.
+        Returns dx (n,); zeros when the matrix is not positive definite.
         """
         if Jcsr is None:
             Jcsr = Js.to_sparse_csr()
-        active = always | (F > 0)
-        base = active
+        base = always | (F > 0)
         L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
         if int(info) != 0:
             return torch.zeros_like(g)
-
-        def model(dx):          # the model's value at dx and its active set there
-            r = F + (Jcsr @ dx[:, None])[:, 0]
-            a = always | (r > 0)
-            return float(0.5 * (r * r * a).sum() + 0.5 * (damp * dx * dx).sum()), a
-
-        dx = -_cho_solve(g[:, None], L)[:, 0]
-        best, best_val = dx, None
-        for _ in range(max_sweeps - 1):     # one sweep (the plain step) stops at the first
-            val, new = model(dx)
-            if bool((new == active).all()):
-                return dx                   # the minimiser on its own active set: the model's
-            if best_val is None or val < best_val:
-                best, best_val = dx, val
-            active = new
-            rows = (new != base).nonzero().flatten()
+        y0 = _cho_solve(g[:, None], L)[:, 0]                # A0^-1 g
+        step = -y0
+        if max_sweeps <= 1:
+            return step
+        M, n = Js.shape
+        pos = torch.full((M,), -1, dtype=torch.long, device=F.device)  # row -> column of Zc
+        Uc, Zc = F.new_zeros(0, n), F.new_zeros(n, 0)       # rows of J met, A0^-1 Uc^T
+        dx, r, piece = torch.zeros_like(g), F, base         # piece: the set step solves
+        for sweep in range(max_sweeps):
+            p = step - dx
+            Jp = (Jcsr @ p[:, None])[:, 0]
+            t = _line_min(r, Jp, dx, p, damp, always)
+            if t <= 0.0:
+                return dx                   # no descent left (rounding)
+            dx, r = dx + t * p, r + t * Jp
+            act = always | (r > 0)
+            if t == 1.0 and bool((act == piece).all()):
+                return dx                   # a Newton point on its own active set: m's minimum
+            if sweep == max_sweeps - 1:
+                break
+            piece = act
+            rows = (piece != base).nonzero().flatten()
             if rows.numel() <= low_rank:
-                sign = new[rows].to(F.dtype) * 2 - 1              # +1 entered, -1 left
-                U = Js.index_select(0, rows).to_dense()          # (r, n)
-                g_k = g + U.t() @ (sign * F[rows])
-                Zy = _cho_solve(torch.cat([U.t(), g_k[:, None]], 1), L)
-                Z, y = Zy[:, :-1], Zy[:, -1]                    # A0^-1 U^T, A0^-1 g_k
-                cap = torch.diag(sign) + U @ Z                  # diag(s)^-1 = diag(s)
+                fresh = rows[pos[rows] < 0]
+                if fresh.numel():
+                    Uf = Js.index_select(0, fresh).to_dense()      # (f, n)
+                    pos[fresh] = torch.arange(Uc.shape[0], Uc.shape[0] + fresh.numel(),
+                                              device=F.device)
+                    Uc = torch.cat([Uc, Uf])
+                    Zc = torch.cat([Zc, _cho_solve(Uf.t(), L)], 1)
+                at = pos[rows]
+                U, Z = Uc[at], Zc[:, at]                            # (r, n), A0^-1 U^T
+                sign = piece[rows].to(F.dtype) * 2 - 1              # +1 entered, -1 left
+                y = y0 + Z @ (sign * F[rows])                       # A0^-1 g_A
+                cap = torch.diag(sign) + U @ Z                      # diag(s)^-1 = diag(s)
                 w, info = torch.linalg.solve_ex(cap, U @ y)
-                step = -(y - Z @ w)
-                if int(info) == 0 and bool(torch.isfinite(step).all()):
-                    dx = step
+                newton = -(y - Z @ w)
+                if int(info) == 0 and bool(torch.isfinite(newton).all()):
+                    step = newton
                     continue
             # many rows changed (or the small system failed): a fresh factorisation
-            dJtJ, dg = _LSQ.weighted_normal(Js, new.to(F.dtype) - base.to(F.dtype), F)
-            JtJ, g, base = JtJ + dJtJ, g + dg, new
+            dJtJ, dg = _LSQ.weighted_normal(Js, piece.to(F.dtype) - base.to(F.dtype), F)
+            JtJ, g, base = JtJ + dJtJ, g + dg, piece
             L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
             if int(info) != 0:
-                return best
-            dx = -_cho_solve(g[:, None], L)[:, 0]
-        # the sweeps did not settle (semismooth Newton on a piecewise quadratic is not
-        # monotone, and near-singular Woodbury systems at small dampings can throw a sweep
-        # far off): the best of the sweeps' steps
-        if best_val is not None and model(dx)[0] > best_val:
-            return best
+                return dx
+            y0 = _cho_solve(g[:, None], L)[:, 0]
+            step = -y0
+            pos.fill_(-1)
+            Uc, Zc = F.new_zeros(0, n), F.new_zeros(n, 0)
         return dx
+
+
+def _line_min(r: torch.Tensor, Jp: torch.Tensor, dx: torch.Tensor, p: torch.Tensor,
+              damp: torch.Tensor, always: torch.Tensor) -> float:
+    """argmin over t in [0, 1] of the convex, C1, piecewise-quadratic
+        phi(t) = 0.5 sum_always (r + t Jp)^2 + 0.5 sum_other max(0, r + t Jp)^2
+                 + 0.5 sum damp (dx + t p)^2,
+    exactly: phi'(t) = a + b t between the breakpoints t_m = -r_m / Jp_m of the other rows
+    in (0, 1) (a row enters where its r + t Jp turns positive, leaves where it turns
+    negative), continuous and nondecreasing; the minimiser is its first zero, or 1.
+
+    r, Jp: (M,) the rows at dx and their change along p; dx, p, damp: (n,); always: (M,)
+    bool. Returns t as a float.
+    """
+    on = always | (r > 0) | ((r == 0) & (Jp > 0))          # active just after t = 0
+    a = (r * Jp * on).sum() + (damp * dx * p).sum()
+    b = (Jp * Jp * on).sum() + (damp * p * p).sum()
+    tm = -r / torch.where(Jp == 0, torch.ones_like(Jp), Jp)
+    ev = ~always & (Jp != 0) & (tm > 0) & (tm < 1)
+    if bool(ev.any()):
+        te, order = torch.sort(tm[ev])
+        re, je = r[ev][order], Jp[ev][order]
+        sgn = torch.where(je > 0, 1.0, -1.0).to(r.dtype)            # enters / leaves at te
+        A = torch.cat([a[None], a + torch.cumsum(sgn * re * je, 0)])  # segment k ends at
+        Bk = torch.cat([b[None], b + torch.cumsum(sgn * je * je, 0)])  # te[k] (1 for the last)
+        ends = torch.cat([te, te.new_ones(1)])
+        hit = (A + Bk * ends >= 0).nonzero()
+        if hit.numel() == 0:
+            return 1.0
+        a, b = A[int(hit[0, 0])], Bk[int(hit[0, 0])]
+    elif float(a + b) < 0:
+        return 1.0
+    if float(b) <= 0:
+        return 1.0 if float(a) < 0 else 0.0
+    return float((-a / b).clamp(0.0, 1.0))
 
 
 def damping_scale(diag: torch.Tensor, viol: torch.Tensor, mode: str = "adaptive",

@@ -68,7 +68,8 @@ class SolverSettings:
     max_step: largest change of any design variable in one Gauss-Newton step (trust region).
     lm_step: the LM step: "hinge" solves the Gauss-Newton model of the rows violated now;
         "active_set" minimises the piecewise-quadratic model in which every inequality the
-        step would violate counts too (semismooth Newton, at most active_set_sweeps linear
+        step would violate counts too (semismooth Newton with an exact line search, at most
+        active_set_sweeps linear
         solves per trial step).
     lm_jacobian: how the LM Jacobian is formed (solve/jacobian.py): "pointwise" (the
         default; the chain rule through the samples' coordinates, whose body quantities are
@@ -136,7 +137,7 @@ class SolverSettings:
     probes: int = 8
     max_step: float = 0.2
     lm_step: str = "active_set"
-    active_set_sweeps: int = 6
+    active_set_sweeps: int = 20
     lm_jacobian: str = "pointwise"
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
