@@ -489,7 +489,7 @@ def test_line_min_finds_the_minimum_along_the_line():
         p = torch.randn(J.shape[1], generator=g, dtype=torch.float64)
         r, Jp = F + J @ dx, J @ p
 
-        def phi(t):
+        def phi(t, J=J, F=F, always=always, damp=damp, dx=dx, p=p):
             return _model(J, F, always, damp, dx + t * p)[0]
 
         t = _line_min(r, Jp, dx, p, damp, always)
