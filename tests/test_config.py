@@ -186,6 +186,8 @@ BAD = {
     "jacobian reuse 1": ({"solver": {"lm_reuse": 1}}, ["solver.lm_reuse = 1", ">= 0 and < 1"]),
     "unknown damping": ({"solver": {"lm_damping": "levenberg"}},
                         ["solver.lm_damping = 'levenberg'", "adaptive", "marquardt"]),
+    "unknown damping update": ({"solver": {"lm_damping_update": "nielsen"}},
+                               ["solver.lm_damping_update = 'nielsen'", "gain", "fixed"]),
     "zero damping switch": ({"solver": {"lm_damping_switch": 0}},
                             ["solver.lm_damping_switch = 0", "> 0"]),
     "unknown lm step": ({"solver": {"lm_step": "dogleg"}},
@@ -558,10 +560,12 @@ def test_lm_jacobian_and_geodesic_reach_the_solver(tmp_path):
     from torchgait.api import solver_settings
 
     cfg = load_config(_write(tmp_path, "solver: {lm_jacobian: direct, lm_geodesic: 0.75, "
-                                       "lm_damping: geometric, lm_damping_switch: 3}\n"))
+                                       "lm_damping: geometric, lm_damping_switch: 3, "
+                                       "lm_damping_update: fixed}\n"))
     s = solver_settings(cfg)
     assert (s.lm_jacobian, s.lm_geodesic) == ("direct", 0.75)
     assert (s.lm_damping, s.lm_damping_switch) == ("geometric", 3.0)
+    assert s.lm_damping_update == "fixed"
 
 
 def test_solver_choices_follow_the_solver(tmp_path):

@@ -17,6 +17,7 @@ dataclass field below. Sections and what they hold:
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
                     hinge), lm_jacobian (pointwise | colours | direct), lm_damping
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
+                    lm_damping_update (gain | fixed),
                     lm_geodesic (>= 0, 0 off), lm_reuse (0 <= . < 1, 0 off), phases,
                     descent_* (the descent phase; descent_cycles 0 turns it off), penalty
                     schedule, cost_scale, budgets, warm_start
@@ -227,6 +228,7 @@ class SolverSection:
     lm_jacobian: str = "pointwise"
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
+    lm_damping_update: str = "gain"
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
     kinematic_phase: bool = False
@@ -579,6 +581,7 @@ _SCHEMA: dict[str, Any] = {
         "lm_jacobian": _choice("pointwise", "colours", "direct"),
         "lm_damping": _choice("adaptive", "marquardt", "geometric"),
         "lm_damping_switch": _POSITIVE,
+        "lm_damping_update": _choice("gain", "fixed"),
         "lm_geodesic": _num(ge=0),
         "lm_reuse": _num(ge=0, lt=1),
         "kinematic_phase": _bool,

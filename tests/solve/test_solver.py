@@ -11,7 +11,13 @@ from torchgait.gait.guess import initial_guess
 from torchgait.gait.problem import GaitProblem, ProblemSettings
 from torchgait.gait.stepping import make_plan, walk_stages
 from torchgait.model import load_skeleton
-from torchgait.solve.gauss_newton import _LSQ, _line_min, damping_scale, solve_batch_lm
+from torchgait.solve.gauss_newton import (
+    _LSQ,
+    _line_min,
+    damping_scale,
+    gain_damping_update,
+    solve_batch_lm,
+)
 from torchgait.solve.lbfgs import History, armijo_search
 from torchgait.solve.penalty import SolverSettings, _Merit, solve_batch
 
@@ -82,7 +88,7 @@ KIN = ProblemSettings(segments_per_stage=6, samples_per_segment=1,
                                 "joint_limits", "fca", "static_velocity", "static_acceleration"))
 
 
-@pytest.mark.parametrize("inner", ["lm", "lm_marquardt", "lm_geodesic", "lbfgs"])
+@pytest.mark.parametrize("inner", ["lm", "lm_marquardt", "lm_geodesic", "lm_fixed", "lbfgs"])
 def test_violation_falls_by_orders_of_magnitude(skel, inner):
     # the kinematic families of a one-step walk (the solver's first phase)
     P = small_problem(skel, settings=KIN)
@@ -92,8 +98,10 @@ def test_violation_falls_by_orders_of_magnitude(skel, inner):
     if inner.startswith("lm"):
         geo = 0.75 if inner == "lm_geodesic" else 0.0
         damping = "marquardt" if inner == "lm_marquardt" else "adaptive"
+        update = "fixed" if inner == "lm_fixed" else "gain"
         res = solve_batch_lm(P, x0, SolverSettings(max_evals=80, max_inner=10,
-                                                   lm_geodesic=geo, lm_damping=damping))
+                                                   lm_geodesic=geo, lm_damping=damping,
+                                                   lm_damping_update=update))
     else:
         res = solve_batch(P, x0, SolverSettings(max_evals=400, max_inner=60))
     v1, _, _ = m.violation_at(res.x, torch.ones(1, dtype=torch.bool))
@@ -203,6 +211,8 @@ def test_settings_are_validated():
         SolverSettings(lm_geodesic=-0.5)
     with pytest.raises(ValueError, match="lm_damping = 'levenberg': allowed 'adaptive'"):
         SolverSettings(lm_damping="levenberg")
+    with pytest.raises(ValueError, match="lm_damping_update = 'nielsen': allowed 'fixed' or"):
+        SolverSettings(lm_damping_update="nielsen")
     with pytest.raises(ValueError, match="lm_damping_switch = 0.0: must be > 0"):
         SolverSettings(lm_damping_switch=0.0)
     with pytest.raises(ValueError, match=r"lm_reuse = 1.0: must be in \[0, 1\)"):
@@ -449,6 +459,27 @@ def _random_lsq(seed, n_always, damping):
     always = torch.arange(M) < n_always
     damp = torch.full((n,), damping, dtype=torch.float64)
     return J, J.to_sparse().coalesce(), F, always, damp
+
+
+def test_gain_damping_update_follows_the_gain_ratio():
+    mu = torch.full((5,), 1e-2, dtype=torch.float64)
+    nu = torch.tensor([2.0, 2.0, 8.0, 2.0, 4.0], dtype=torch.float64)
+    acc = torch.tensor([True, True, True, False, False])
+    rej = torch.tensor([False, False, False, True, False])
+    ratio = torch.tensor([1.0, 0.5, 0.0, -3.0, 0.7], dtype=torch.float64)
+    m, v = gain_damping_update(mu, nu, acc, rej, ratio)
+    torch.testing.assert_close(m, torch.tensor([1e-2 / 3, 1e-2, 2e-2, 2e-2, 1e-2],
+                                               dtype=torch.float64))
+    torch.testing.assert_close(v, torch.tensor([2.0, 2.0, 2.0, 4.0, 4.0], dtype=torch.float64))
+    # rejections in a row: x2, x4, x8
+    m, v = mu[:1], nu[:1]
+    for _ in range(3):
+        m, v = gain_damping_update(m, v, torch.tensor([False]), torch.tensor([True]), ratio[:1])
+    torch.testing.assert_close(m, torch.tensor([1e-2 * 64], dtype=torch.float64))
+    # the floor
+    m, _ = gain_damping_update(torch.tensor([1e-9], dtype=torch.float64), nu[:1],
+                               torch.tensor([True]), torch.tensor([False]), ratio[:1])
+    assert float(m) == 1e-9
 
 
 def test_active_set_sweeps_descend_the_model_monotonically():

@@ -529,6 +529,26 @@ def damping_scale(diag: torch.Tensor, viol: torch.Tensor, mode: str = "adaptive"
     return torch.where((viol <= switch)[:, None], geo, D)
 
 
+def gain_damping_update(mu: torch.Tensor, nu: torch.Tensor, accepted: torch.Tensor,
+                        rejected: torch.Tensor, ratio: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nielsen's LM damping update (Madsen, Nielsen and Tingleff, "Methods for non-linear
+    least squares problems", 2004, eq. 3.16 and after), SolverSettings.lm_damping_update
+    "gain": an accepted step multiplies the damping by max(1/3, 1 - (2 rho - 1)^3), rho =
+    actual / predicted decrease of the sum of squares (rho >= 1: divided by 3; rho = 1/2:
+    kept; rho near 0: doubled), floored at 1e-9, and resets nu to 2; each rejection in a
+    row multiplies it by nu and doubles nu (2, 4, 8, ...). Rows that are neither keep both.
+
+    mu, nu, ratio: (b,); accepted, rejected: (b,) bool. Returns the new (mu, nu).
+    """
+    scale = (1 - (2 * ratio - 1) ** 3).clamp(min=1 / 3)
+    new_mu = torch.where(accepted, (mu * scale).clamp(min=1e-9),
+                         torch.where(rejected, mu * nu, mu))
+    new_nu = torch.where(accepted, torch.full_like(nu, 2.0),
+                         torch.where(rejected, 2 * nu, nu))
+    return new_mu, new_nu
+
+
 def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
                        lsq: _LSQ | None = None) -> torch.Tensor:
     """(B, n) steps from x (B, n) that lower each variant's cost and hold its equality
@@ -629,6 +649,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     vcur = viol.clone()     # (B,) worst violation / tolerance at each variant's iterate
     running = st.running
     mu = torch.full((B,), 1e-3, dtype=LINEAR_ALGEBRA_DTYPE, device=x0.device)
+    nu = torch.full_like(mu, 2.0)   # "gain" damping update: the growth after a rejection
+    gain = s.lm_damping_update == "gain"
     iters = torch.zeros(B, dtype=torch.long, device=x0.device)
     evals = torch.zeros_like(iters)
     inner = torch.zeros_like(iters)
@@ -682,7 +704,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         accepted = torch.zeros(len(idx), dtype=torch.bool, device=x0.device)
         step_small = torch.zeros_like(accepted)
         gave_up = torch.zeros_like(accepted)    # a chord step that failed its one trial
-        x_new, f_new, m = x[ii].clone(), f0.clone(), mu[ii].clone()
+        x_new, f_new, m, v = x[ii].clone(), f0.clone(), mu[ii].clone(), nu[ii].clone()
         r_new = None        # (len(idx), R) constraint residuals at each variant's accepted step
         Fu_new = None       # (len(idx), M) unclamped rows there (for a chord step after it)
         for _ in range(16):
@@ -701,6 +723,14 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             big = dx.abs().max(-1, keepdim=True).values
             dx = dx * (s.max_step / big.clamp(min=s.max_step))
             xt = x[ii] + dx.to(x.dtype)
+            if gain:
+                # the decrease of the sum of squares that the step's (undamped) model
+                # predicts: |F_A|^2 - |[F + J dx]_A(dx)|^2
+                pred = torch.zeros_like(f0)
+                for b in range(len(idx)):
+                    if bool(todo[b]):
+                        rb = Fu[b] + (Jcsr[b] @ dx[b][:, None])[:, 0]
+                        pred[b] = f0[b] - (rb * rb * (always | (rb > 0))).sum()
             with torch.no_grad():
                 if s.lm_reuse > 0:
                     # the unclamped rows too, for a chord step from this point; clamped
@@ -725,8 +755,13 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             # a chord step gets one trial at the damping it has: if it fails, the next
             # iteration forms a new Jacobian (the damping is the Jacobian's business)
             gave_up |= todo & chord & ~ok
-            m = torch.where(ok, (m / 3).clamp(min=1e-9),
-                            torch.where(todo & ~chord, m * 4, m))
+            if gain:
+                ratio = (f0 - ft) / torch.where(pred > 0, pred, torch.ones_like(pred))
+                ratio = torch.where(pred > 0, ratio, torch.ones_like(ratio))
+                m, v = gain_damping_update(m, v, ok, todo & ~chord & ~ok, ratio)
+            else:
+                m = torch.where(ok, (m / 3).clamp(min=1e-9),
+                                torch.where(todo & ~chord, m * 4, m))
         if s.lm_reuse > 0:
             nxt = accepted & (f_new <= s.lm_reuse * f0)
             reuse[ii] = nxt
@@ -734,6 +769,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 if bool(nxt[j]):
                     kept_J[b][2] = Fu_new[j]
         mu[ii] = m
+        nu[ii] = v
         x[ii] = x_new
         vcur[ii] = torch.where(accepted, merit.normalized_violation(r_new), vcur[ii])
         iters[ii] += 1
@@ -766,4 +802,4 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     return _result(problem, x, st, iters, evals, t_start, log)
 
 
-__all__ = ["cost_tangent_steps", "damping_scale", "solve_batch_lm"]
+__all__ = ["cost_tangent_steps", "damping_scale", "gain_damping_update", "solve_batch_lm"]

@@ -81,6 +81,10 @@ class SolverSettings:
         above lm_damping_switch tolerances, then its geometric mean with Levenberg's
         isotropic damping), "marquardt" or "geometric" throughout.
     lm_damping_switch: the violation, in tolerances, below which "adaptive" switches.
+    lm_damping_update: how the LM damping moves between trial steps: "gain" (the default:
+        Nielsen's update from each accepted step's gain ratio, actual over predicted decrease
+        of the sum of squares, and growth by 2, 4, 8, ... over rejections in a row) or
+        "fixed" (divided by 3 after every accepted step, multiplied by 4 after a rejection).
     lm_geodesic: > 0 adds the geodesic acceleration to each LM trial step where its size
         relative to the step is at most this (Transtrum and Sethna's alpha, e.g. 0.75);
         0 (the default) leaves the step as it is.
@@ -141,6 +145,7 @@ class SolverSettings:
     lm_jacobian: str = "pointwise"
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
+    lm_damping_update: str = "gain"
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
     descent_cycles: int = 8
@@ -162,6 +167,9 @@ class SolverSettings:
         if self.lm_damping not in LM_DAMPINGS:
             raise ValueError(f"lm_damping = {self.lm_damping!r}: allowed "
                              + ", ".join(map(repr, LM_DAMPINGS)))
+        if self.lm_damping_update not in ("fixed", "gain"):
+            raise ValueError(f"lm_damping_update = {self.lm_damping_update!r}: allowed 'fixed'"
+                             " or 'gain'")
         if not self.lm_damping_switch > 0:
             raise ValueError(f"lm_damping_switch = {self.lm_damping_switch!r}: must be > 0")
         if not (isinstance(self.descent_cycles, int) and self.descent_cycles >= 0):
