@@ -258,6 +258,32 @@ def test_worker_processes_solve_each_variant_as_one_process_does():
         assert sol.summary(0)["status"] == one.result.status[idx[0]]
 
 
+class _DiesInTheWorker:
+    """Settings whose unpickling ends the process it happens in (a worker's)."""
+
+    def __reduce__(self):
+        import os
+
+        return (os._exit, (3,))
+
+
+def test_a_worker_that_dies_is_an_error_not_a_hang():
+    """A worker killed mid-chunk (the system's OOM killer, say) stops the solve with an
+    error naming the variants and the likely cause, instead of waiting for its chunk."""
+    import time
+
+    import pytest
+
+    from torchgait.api import solve_in_processes
+
+    variants = expand_variants(config_from_dict(TINY))
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match=r"a worker process died while variants .* lack "
+                                           r"of memory .*run.workers = 2"):
+        solve_in_processes(variants, 2, settings=_DiesInTheWorker(), threads=1)
+    assert time.perf_counter() - t0 < 120
+
+
 def test_workers_are_refused_on_a_gpu():
     import pytest
 

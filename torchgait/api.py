@@ -244,7 +244,8 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     after another. An error in a worker is raised here, after the workers are stopped.
     """
     import multiprocessing
-    import queue
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
     t0 = time.perf_counter()
     device = torch.device(device or variants[0].config.run.device)
@@ -257,25 +258,28 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     chunks = _chunks(P.B, workers)
     workers = min(workers, len(chunks))
     threads = threads or max(1, torch.get_num_threads() // workers)
-    parts, ended = [], queue.Queue()
-    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init,
-                                                     initargs=(threads,))
+    parts = []
+    # a ProcessPoolExecutor, not a multiprocessing.Pool: a worker that dies (killed by the
+    # system for lack of memory, say) breaks the executor, which every pending chunk then
+    # reports, where a Pool replaces the worker silently and waits for its chunk forever
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_init, initargs=(threads,))
     finished = False
     try:
-        for idx in chunks:
-            pool.apply_async(_solve_chunk, ([variants[b] for b in idx], str(device),
-                                            P.skel.dtype, None if x0 is None else x0[idx].cpu(),
-                                            settings),
-                             callback=lambda out, idx=idx: ended.put((idx, out, None)),
-                             error_callback=lambda e, idx=idx: ended.put((idx, None, e)))
-        while len(parts) < len(chunks):
+        pending = {pool.submit(_solve_chunk, [variants[b] for b in idx], str(device),
+                               P.skel.dtype, None if x0 is None else x0[idx].cpu(),
+                               settings): idx for idx in chunks}
+        for fut in as_completed(pending):
+            idx = pending[fut]
             try:
-                idx, out, err = ended.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if err is not None:
-                raise err
-            x0_chunk, r, wall = out
+                x0_chunk, r, wall = fut.result()
+            except BrokenProcessPool as e:
+                done = sorted(b for i, _, _ in parts for b in i)
+                raise RuntimeError(
+                    f"a worker process died while variants {idx[0]}..{idx[-1]} were being "
+                    f"solved ({len(done)} of {P.B} variants had ended); a worker killed by "
+                    f"the system for lack of memory is the usual cause: try fewer workers "
+                    f"(run.workers = {workers}) or smaller batches") from e
             parts.append((idx, x0_chunk, r))
             if on_chunk is not None:
                 on_chunk(idx, Solution(P.select(idx), replace(r, wall_time=wall),
@@ -283,9 +287,13 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
         finished = True
     finally:
         # an error or an interrupt stops the workers at once; their chunks are lost, the
-        # chunks that ended were handed to on_chunk
-        pool.close() if finished else pool.terminate()
-        pool.join()
+        # chunks that ended were handed to on_chunk (the executor has no public way to stop
+        # a running task: its processes are terminated)
+        if not finished:
+            procs = getattr(pool, "_processes", None) or {}
+            for proc in list(procs.values()):
+                proc.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
     res = _cat_results(parts, P.B)
     res.wall_time = time.perf_counter() - t0
     x0 = torch.empty_like(res.x)

@@ -587,6 +587,33 @@ def test_weighted_normal_adds_and_removes_rows():
     torch.testing.assert_close(gr + dg, J[b].T @ F[b])
 
 
+def test_normal_equations_do_not_leak_memory():
+    """masked_normal a few hundred times on a Jacobian of the level walk's shape keeps the
+    process's peak memory: CSR @ CSR of torch 2.13 on the CPU leaks its result (about
+    2.5 MB a call at the level walk's size, 11 GB per worker over a B = 64 sweep)."""
+    import resource
+
+    g = torch.Generator().manual_seed(0)
+    M, n, per_row = 3000, 600, 8
+    rows = torch.arange(M).repeat_interleave(per_row)
+    cols = torch.randint(0, n, (M * per_row,), generator=g)
+    J = torch.sparse_coo_tensor(torch.stack([rows, cols]),
+                                torch.randn(M * per_row, generator=g, dtype=torch.float64),
+                                (M, n), check_invariants=True).coalesce()
+    F = torch.randn(M, generator=g, dtype=torch.float64)
+    active = F > -0.5
+    JtJ, _ = _LSQ.masked_normal(J, active, F)
+    Jd = J.to_dense()[active]
+    torch.testing.assert_close(JtJ, Jd.T @ Jd)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss      # KiB on Linux
+    for _ in range(150):
+        _LSQ.masked_normal(J, active, F)
+    grown = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    # the result is 600 x 600 doubles (2.7 MiB); a leak of its sparse form would add
+    # about that much per call
+    assert grown < 100, f"peak memory grew by {grown:.0f} MiB"
+
+
 def test_cost_tangent_steps_lower_the_cost_model_along_the_constraints(skel):
     """The descent phase's trial step minimises |F_c + J_c dx|^2 + |J_e dx|^2 (+ damping),
     J_e the equality rows (weighted by descent_rho): below its value at dx = 0, |F_c|^2, so

@@ -341,22 +341,18 @@ class _LSQ:
         keep = w[rows] != 0
         idx = Js.indices()[:, keep]
         vals = Js.values()[keep]
-        M, n = Js.shape
-        # J^T coalesced without coalesce()'s sort of (row, column) keys: the entries are
-        # sorted by row, so a stable sort by column alone gives J^T's row-major order; and
-        # the product as CSR @ CSR, which sparse.mm of two COO tensors converts to anyway.
-        # The same bits as Jd.t().coalesce() and sparse.mm(Jt, Jw), in 0.7 of the time
-        # (the level walk's J, 6415 x 1282 with 108k entries: 16.7 against 23.4 ms)
-        order = torch.argsort(idx[1], stable=True)
-        Jt = torch.sparse_coo_tensor(idx.flip(0)[:, order], vals[order], (n, M),
-                                     check_invariants=False, is_coalesced=True)
-        Jw = torch.sparse_coo_tensor(idx, vals * w[idx[0]], (M, n), check_invariants=False,
+        Jd = torch.sparse_coo_tensor(idx, vals, Js.shape, check_invariants=False,
                                      is_coalesced=True)
+        Jw = torch.sparse_coo_tensor(idx, vals * w[idx[0]], Js.shape, check_invariants=False,
+                                     is_coalesced=True)
+        Jt = Jd.t().coalesce()
+        # (CSR @ CSR of torch 2.13 on the CPU is up to 0.7 of this time, the same bits, but
+        # leaks its result's memory, about 2.5 MB a call on the level walk's J: a B = 64
+        # sweep's workers reached 11 GB each)
         with warnings.catch_warnings():
-            # CSR tensors announce themselves as beta
+            # sparse.mm goes through CSR internally, which announces itself as beta
             warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-            JtJ = (Jt.to_sparse_csr() @ Jw.to_sparse_csr()).to_dense()
-            return JtJ, torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
+            return torch.sparse.mm(Jt, Jw).to_dense(), torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
 
     @staticmethod
     def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256,
