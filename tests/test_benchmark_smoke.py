@@ -77,3 +77,15 @@ def test_an_interrupted_benchmark_keeps_the_cases_it_finished(bench, tmp_path, m
     assert data["complete"] is False
     assert [(r["problem"], r["B"]) for r in data["rows"]] == [("sweep", 1)]
     assert not out.exists()
+
+
+def test_walks_script_parses_its_overrides(load_script):
+    walks = load_script("walks")
+    names = {"lm_damping_update", "active_set_sweeps", "max_step"}
+    assert walks._override("lm_damping_update=fixed", names) == ("lm_damping_update", "fixed")
+    assert walks._override("active_set_sweeps=10", names) == ("active_set_sweeps", 10)
+    assert walks._override("max_step=0.1", names) == ("max_step", 0.1)
+    with pytest.raises(SystemExit, match="--set 'nosuch=1': expected NAME=VALUE"):
+        walks._override("nosuch=1", names)
+    with pytest.raises(SystemExit, match="expected NAME=VALUE"):
+        walks._override("max_step", names)
