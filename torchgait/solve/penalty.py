@@ -69,8 +69,7 @@ class SolverSettings:
     lm_step: the LM step: "hinge" solves the Gauss-Newton model of the rows violated now;
         "active_set" minimises the piecewise-quadratic model in which every inequality the
         step would violate counts too (semismooth Newton with an exact line search, at most
-        active_set_sweeps linear
-        solves per trial step).
+        active_set_sweeps linear solves per trial step).
     lm_jacobian: how the LM Jacobian is formed (solve/jacobian.py): "pointwise" (the
         default; the chain rule through the samples' coordinates, whose body quantities are
         pointwise in time), "colours" (written-out forward mode of the body along each
