@@ -372,11 +372,11 @@ class _LSQ:
         [0, 1] (`_line_min`, exact: m is a piecewise quadratic along a line). The sweeps
         end at a Newton point that keeps its own active set (m's minimiser), or after
         max_sweeps linear solves at the last (and lowest) point. Without the line search
-        (full Newton steps) the sweeps are not monotone: on 47 steps of
-        the level walk a fifth of them came back more than twice the model's minimum
-        (up to 2e4 times it, 7 above m(0)), and two mathematically equal ways of solving
-        for the Newton point returned steps up to 1e3 apart in m; with it and 20 sweeps,
-        all 47 are within 1.2e-4 of the minimum (docs/benchmark_notes.md).
+        (full Newton steps) the sweeps are not monotone: on 47 steps of the level walk a
+        fifth of them came back more than twice the model's minimum (up to 2e4 times it,
+        7 above m(0)), and two mathematically equal ways of solving for the Newton point
+        returned steps up to 1e3 apart in m; with it and 20 sweeps, all 47 are within
+        1.2e-4 of the minimum (docs/benchmark_notes.md).
 
         The Newton points come from the first set's Cholesky factor L (A0 = J_0^T J_0 +
         damp) by the Sherman-Morrison-Woodbury identity over the r rows U that differ from
