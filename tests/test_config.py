@@ -573,9 +573,10 @@ def test_solver_choices_follow_the_solver(tmp_path):
     # value the solver offers must load and reach SolverSettings
     from torchgait.api import solver_settings
     from torchgait.solve.jacobian import MODES
-    from torchgait.solve.penalty import LM_DAMPINGS
+    from torchgait.solve.penalty import LM_DAMPING_UPDATES, LM_DAMPINGS
 
-    for key, values in (("lm_damping", LM_DAMPINGS), ("lm_jacobian", MODES)):
+    for key, values in (("lm_damping", LM_DAMPINGS), ("lm_jacobian", MODES),
+                        ("lm_damping_update", LM_DAMPING_UPDATES)):
         for v in values:
             cfg = load_config(_write(tmp_path, f"solver: {{{key}: {v}}}\n"))
             assert getattr(solver_settings(cfg), key) == v

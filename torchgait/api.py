@@ -274,10 +274,10 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
             try:
                 x0_chunk, r, wall = fut.result()
             except BrokenProcessPool as e:
-                done = sorted(b for i, _, _ in parts for b in i)
+                ended = sum(len(i) for i, _, _ in parts)
                 raise RuntimeError(
                     f"a worker process died while variants {idx[0]}..{idx[-1]} were being "
-                    f"solved ({len(done)} of {P.B} variants had ended); a worker killed by "
+                    f"solved ({ended} of {P.B} variants had ended); a worker killed by "
                     f"the system for lack of memory is the usual cause: try fewer workers "
                     f"(run.workers = {workers}) or smaller batches") from e
             parts.append((idx, x0_chunk, r))

@@ -211,7 +211,7 @@ def test_settings_are_validated():
         SolverSettings(lm_geodesic=-0.5)
     with pytest.raises(ValueError, match="lm_damping = 'levenberg': allowed 'adaptive'"):
         SolverSettings(lm_damping="levenberg")
-    with pytest.raises(ValueError, match="lm_damping_update = 'nielsen': allowed 'fixed' or"):
+    with pytest.raises(ValueError, match="lm_damping_update = 'nielsen': allowed 'gain', 'fi"):
         SolverSettings(lm_damping_update="nielsen")
     with pytest.raises(ValueError, match="lm_damping_switch = 0.0: must be > 0"):
         SolverSettings(lm_damping_switch=0.0)
@@ -462,23 +462,27 @@ def _random_lsq(seed, n_always, damping):
 
 
 def test_gain_damping_update_follows_the_gain_ratio():
-    mu = torch.full((5,), 1e-2, dtype=torch.float64)
-    nu = torch.tensor([2.0, 2.0, 8.0, 2.0, 4.0], dtype=torch.float64)
-    acc = torch.tensor([True, True, True, False, False])
-    rej = torch.tensor([False, False, False, True, False])
-    ratio = torch.tensor([1.0, 0.5, 0.0, -3.0, 0.7], dtype=torch.float64)
-    m, v = gain_damping_update(mu, nu, acc, rej, ratio)
-    torch.testing.assert_close(m, torch.tensor([1e-2 / 3, 1e-2, 2e-2, 2e-2, 1e-2],
+    mu = torch.full((6,), 1e-2, dtype=torch.float64)
+    nu = torch.tensor([2.0, 2.0, 8.0, 2.0, 4.0, 2.0], dtype=torch.float64)
+    acc = torch.tensor([True, True, True, False, False, True])
+    rej = torch.tensor([False, False, False, True, False, False])
+    # gain ratios 1, 1/2, 0, -3, 0.7 and a prediction of 0 (counts as 1)
+    actual = torch.tensor([2.0, 1.0, 0.0, -6.0, 1.4, 1e-20], dtype=torch.float64)
+    pred = torch.tensor([2.0, 2.0, 2.0, 2.0, 2.0, 0.0], dtype=torch.float64)
+    m, v = gain_damping_update(mu, nu, acc, rej, actual, pred)
+    torch.testing.assert_close(m, torch.tensor([1e-2 / 3, 1e-2, 2e-2, 2e-2, 1e-2, 1e-2 / 3],
                                                dtype=torch.float64))
-    torch.testing.assert_close(v, torch.tensor([2.0, 2.0, 2.0, 4.0, 4.0], dtype=torch.float64))
+    torch.testing.assert_close(v, torch.tensor([2.0, 2.0, 2.0, 4.0, 4.0, 2.0],
+                                               dtype=torch.float64))
     # rejections in a row: x2, x4, x8
     m, v = mu[:1], nu[:1]
     for _ in range(3):
-        m, v = gain_damping_update(m, v, torch.tensor([False]), torch.tensor([True]), ratio[:1])
+        m, v = gain_damping_update(m, v, torch.tensor([False]), torch.tensor([True]),
+                                   actual[:1], pred[:1])
     torch.testing.assert_close(m, torch.tensor([1e-2 * 64], dtype=torch.float64))
     # the floor
     m, _ = gain_damping_update(torch.tensor([1e-9], dtype=torch.float64), nu[:1],
-                               torch.tensor([True]), torch.tensor([False]), ratio[:1])
+                               torch.tensor([True]), torch.tensor([False]), actual[:1], pred[:1])
     assert float(m) == 1e-9
 
 

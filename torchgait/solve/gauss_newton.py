@@ -526,7 +526,7 @@ def damping_scale(diag: torch.Tensor, viol: torch.Tensor, mode: str = "adaptive"
 
 
 def gain_damping_update(mu: torch.Tensor, nu: torch.Tensor, accepted: torch.Tensor,
-                        rejected: torch.Tensor, ratio: torch.Tensor
+                        rejected: torch.Tensor, actual: torch.Tensor, predicted: torch.Tensor
                         ) -> tuple[torch.Tensor, torch.Tensor]:
     """Nielsen's LM damping update (Madsen, Nielsen and Tingleff, "Methods for non-linear
     least squares problems", 2004, eq. 3.16 and after), SolverSettings.lm_damping_update
@@ -534,9 +534,14 @@ def gain_damping_update(mu: torch.Tensor, nu: torch.Tensor, accepted: torch.Tens
     actual / predicted decrease of the sum of squares (rho >= 1: divided by 3; rho = 1/2:
     kept; rho near 0: doubled), floored at 1e-9, and resets nu to 2; each rejection in a
     row multiplies it by nu and doubles nu (2, 4, 8, ...). Rows that are neither keep both.
+    A prediction that is not positive (rounding at a stationary point) counts as rho = 1.
 
-    mu, nu, ratio: (b,); accepted, rejected: (b,) bool. Returns the new (mu, nu).
+    mu, nu, actual, predicted: (b,) (the decreases of the sum of squares); accepted,
+    rejected: (b,) bool. Returns the new (mu, nu).
     """
+    pos = predicted > 0
+    ratio = torch.where(pos, actual / torch.where(pos, predicted, torch.ones_like(predicted)),
+                        torch.ones_like(actual))
     scale = (1 - (2 * ratio - 1) ** 3).clamp(min=1 / 3)
     new_mu = torch.where(accepted, (mu * scale).clamp(min=1e-9),
                          torch.where(rejected, mu * nu, mu))
@@ -752,9 +757,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             # iteration forms a new Jacobian (the damping is the Jacobian's business)
             gave_up |= todo & chord & ~ok
             if gain:
-                ratio = (f0 - ft) / torch.where(pred > 0, pred, torch.ones_like(pred))
-                ratio = torch.where(pred > 0, ratio, torch.ones_like(ratio))
-                m, v = gain_damping_update(m, v, ok, todo & ~chord & ~ok, ratio)
+                m, v = gain_damping_update(m, v, ok, todo & ~chord & ~ok, f0 - ft, pred)
             else:
                 m = torch.where(ok, (m / 3).clamp(min=1e-9),
                                 torch.where(todo & ~chord, m * 4, m))

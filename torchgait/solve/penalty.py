@@ -32,6 +32,8 @@ from .lbfgs import History, armijo_search
 
 STATUSES = ("converged", "max_iter", "diverged", "infeasible")
 LM_DAMPINGS = ("adaptive", "marquardt", "geometric")
+# SolverSettings.lm_damping_update: the LM damping's update between trial steps
+LM_DAMPING_UPDATES = ("gain", "fixed")
 
 
 @dataclass(frozen=True)
@@ -166,9 +168,9 @@ class SolverSettings:
         if self.lm_damping not in LM_DAMPINGS:
             raise ValueError(f"lm_damping = {self.lm_damping!r}: allowed "
                              + ", ".join(map(repr, LM_DAMPINGS)))
-        if self.lm_damping_update not in ("fixed", "gain"):
-            raise ValueError(f"lm_damping_update = {self.lm_damping_update!r}: allowed 'fixed'"
-                             " or 'gain'")
+        if self.lm_damping_update not in LM_DAMPING_UPDATES:
+            raise ValueError(f"lm_damping_update = {self.lm_damping_update!r}: allowed "
+                             + ", ".join(map(repr, LM_DAMPING_UPDATES)))
         if not self.lm_damping_switch > 0:
             raise ValueError(f"lm_damping_switch = {self.lm_damping_switch!r}: must be > 0")
         if not (isinstance(self.descent_cycles, int) and self.descent_cycles >= 0):
