@@ -32,9 +32,65 @@ takes 91 ms (fastest of 30 calls; 166 ms before, measured side by side).
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 MODES = ("pointwise", "colours", "direct")
+
+# ------------------------------------------------------------ the zero tangents' shapes
+# In forward mode, a binary op between a tensor that has a tangent and one that has none
+# (x * c, x + 1.0; nearly every constant of the model and the constraints) gives the
+# constant an efficient zero tangent (a ZeroTensor), and ATen's ZeroTensor kernels of add,
+# sub, mul, div (and the boxed fallback, linalg_cross's) find their result's shape and dtype
+# by running the op on the Meta device. torch registers its Python references (torch._refs) as those Meta kernels: about
+# 0.2 ms a call, and the first call imports torch._dynamo (about a second). One Jacobian of
+# the paper's walk makes 56 such calls, 14 ms of its 81 ms (measured side by side, torch
+# 2.13 on 2 cores). While a Jacobian is formed, `binary_meta` stands in for them: the
+# broadcast shape and torch.result_type, which is what those references give for these ops
+# (tests/solve/test_jacobian.py compares the two). The override is scoped (torch.library's scoped
+# registration, undone on exit, nested scopes stack) and can be turned off with
+# FAST_ZERO_TANGENTS = False.
+FAST_ZERO_TANGENTS = True
+_BINARY_OPS = ("add.Tensor", "sub.Tensor", "mul.Tensor", "div.Tensor", "linalg_cross")
+
+
+def binary_meta(a, b, *, true_division: bool = False) -> torch.Tensor:
+    """The Meta result of add / sub / mul / div (.Tensor overloads) and linalg_cross
+    of a and b (tensors, or
+    Python numbers, as which the dispatcher hands a wrapped number to a Python kernel): an
+    empty meta tensor of their broadcast shape and promoted dtype (floating for
+    true_division)."""
+    dtype = torch.result_type(a, b)
+    if true_division and not (dtype.is_floating_point or dtype.is_complex):
+        dtype = torch.get_default_dtype()
+    tensors = [t for t in (a, b) if isinstance(t, torch.Tensor)]
+    if len(tensors) == 2 and tensors[0].shape != tensors[1].shape:
+        # broadcast_tensors expands in C++; torch.broadcast_shapes is Python (torch._refs)
+        tensors = torch.broadcast_tensors(*tensors)
+    return torch.empty(tensors[0].shape, dtype=dtype, device="meta")
+
+
+def _arith_meta(a, b, *args, **kwargs):      # add and sub take alpha, linalg_cross dim
+    return binary_meta(a, b)
+
+
+def _div_meta(a, b):
+    return binary_meta(a, b, true_division=True)
+
+
+@contextlib.contextmanager
+def fast_zero_tangents():
+    """Within the block, the Meta kernels of `_BINARY_OPS` are `binary_meta` (see above);
+    a no-op where FAST_ZERO_TANGENTS is False or torch has no scoped registration."""
+    scoped = getattr(torch.library, "_scoped_library", None)
+    if not FAST_ZERO_TANGENTS or scoped is None:
+        yield
+        return
+    with scoped("aten", "IMPL") as lib:
+        for op in _BINARY_OPS:
+            lib.impl(op, _div_meta if op.startswith("div") else _arith_meta, "Meta")
+        yield
 
 
 def compressed_jacobian(problem, x: torch.Tensor, seeds: torch.Tensor, outer,
@@ -53,6 +109,11 @@ def compressed_jacobian(problem, x: torch.Tensor, seeds: torch.Tensor, outer,
     """
     if mode not in MODES:
         raise ValueError(f"mode = {mode!r}: allowed {', '.join(map(repr, MODES))}")
+    with fast_zero_tangents():
+        return _compressed_jacobian(problem, x, seeds, outer, mode)
+
+
+def _compressed_jacobian(problem, x, seeds, outer, mode):
     jvp, vmap = torch.func.jvp, torch.func.vmap
     if mode == "direct":
         fun = lambda z: outer(problem.evaluate(z))  # noqa: E731
@@ -104,4 +165,4 @@ def compressed_jacobian(problem, x: torch.Tensor, seeds: torch.Tensor, outer,
     return vmap(jvp_one, out_dims=(None, 0))(*dstate, dbody)
 
 
-__all__ = ["MODES", "compressed_jacobian"]
+__all__ = ["MODES", "compressed_jacobian", "fast_zero_tangents"]

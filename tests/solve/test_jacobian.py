@@ -1,0 +1,136 @@
+"""solve/jacobian.py: the scoped Meta kernels of the zero tangents' binary ops."""
+
+import sys
+
+import pytest
+import torch
+import torch.autograd.forward_ad as fwAD
+
+from torchgait.gait.guess import initial_guess
+from torchgait.model import load_skeleton
+from torchgait.solve import jacobian
+from torchgait.solve.jacobian import binary_meta, compressed_jacobian, fast_zero_tangents
+
+from .test_solver import small_problem
+
+OPS = {"add": torch.add, "sub": torch.sub, "mul": torch.mul, "div": torch.div}
+
+# operands: float64 / float32 / int64 / bool tensors, 0-dim tensors and Python numbers,
+# shapes that broadcast either way
+OPERANDS = [
+    torch.ones(2, 3, dtype=torch.float64),
+    torch.ones(1, 3, dtype=torch.float32),
+    torch.ones(3, dtype=torch.int64),
+    torch.ones(2, 1, dtype=torch.bool),
+    torch.tensor(2.0, dtype=torch.float64),
+    torch.tensor(2.0, dtype=torch.float32),
+    torch.tensor(3),
+    2.5,
+    3,
+]
+
+
+@pytest.mark.parametrize("op", sorted(OPS))
+def test_binary_meta_is_what_torch_references_give(op):
+    """binary_meta gives the shape and dtype of torch's reference implementation (the Meta
+    kernel it stands in for) for every pair of operands, mixed dtypes, 0-dim tensors and
+    Python numbers included."""
+    ref = getattr(torch._refs, op)
+    meta = [t.to("meta") if isinstance(t, torch.Tensor) else t for t in OPERANDS]
+    for am in meta:
+        for bm in meta:
+            if not any(isinstance(t, torch.Tensor) for t in (am, bm)):
+                continue
+            if op == "sub" and torch.bool in (getattr(am, "dtype", None),
+                                              getattr(bm, "dtype", None)):
+                continue                                   # not defined for bools
+            want = ref(am, bm)
+            got = binary_meta(am, bm, true_division=op == "div")
+            assert (got.shape, got.dtype, got.device) == (want.shape, want.dtype,
+                                                          want.device), (op, am, bm)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("op", sorted(OPS))
+def test_forward_mode_with_a_constant_is_the_same_inside_the_scope(op, dtype):
+    """A binary op between a dual tensor and a constant (a tensor of each kind, a 0-dim
+    tensor, a Python number; on either side) gives the same primal and tangent, dtype and
+    shape with the scoped kernels as without them."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 3, generator=g, dtype=torch.float64).to(dtype) + 0.5
+    v = torch.randn(2, 3, generator=g, dtype=torch.float64).to(dtype)
+
+    def run():
+        out = []
+        with fwAD.dual_level():
+            d = fwAD.make_dual(x, v)
+            for c in OPERANDS:
+                if isinstance(c, torch.Tensor) and c.dtype == torch.bool and op == "sub":
+                    c = c.to(dtype)
+                for left in (True, False):
+                    y = OPS[op](d, c) if left else OPS[op](c, d)
+                    p, t = fwAD.unpack_dual(y)
+                    out.append((p.clone(), t.clone()))
+        return out
+
+    plain = run()
+    with fast_zero_tangents():
+        fast = run()
+    for (p0, t0), (p1, t1) in zip(plain, fast, strict=True):
+        assert p0.dtype == p1.dtype and t0.dtype == t1.dtype
+        torch.testing.assert_close(p1, p0, rtol=0, atol=0)
+        torch.testing.assert_close(t1, t0, rtol=0, atol=0)
+
+
+def _reference_calls(fn) -> int:
+    """How many Python functions of torch._refs run during fn()."""
+    count = 0
+
+    def hook(frame, event, arg):
+        nonlocal count
+        if event == "call" and "_refs" in frame.f_code.co_filename:
+            count += 1
+
+    sys.setprofile(hook)
+    try:
+        fn()
+    finally:
+        sys.setprofile(None)
+    return count
+
+
+def test_a_jacobian_runs_no_python_reference_and_gives_the_same_values(monkeypatch):
+    """One compressed Jacobian of a gait problem calls none of torch's Python references
+    (the cost this module avoids; with the scoped kernels turned off it calls them), and
+    its values are those of the unscoped computation, bit for bit."""
+    P = small_problem(load_skeleton(), slopes=(0.0, 0.15))
+    x = initial_guess(P)
+    seeds = torch.randn(7, x.shape[1], generator=torch.Generator().manual_seed(1),
+                        dtype=torch.float64)
+
+    def outer(ev):
+        return torch.cat([v for v in ev.residuals.values()], 1)
+
+    out = {}
+    for fast in (True, False):
+        monkeypatch.setattr(jacobian, "FAST_ZERO_TANGENTS", fast)
+        compressed_jacobian(P, x, seeds, outer)          # lazy initialisation first
+        res = []
+        calls = _reference_calls(lambda res=res: res.append(
+            compressed_jacobian(P, x, seeds, outer)))
+        out[fast] = (calls, res[0])
+    assert out[True][0] == 0
+    assert out[False][0] > 0
+    for a, b in zip(out[True][1], out[False][1], strict=True):
+        assert torch.equal(a, b)
+
+
+def test_the_scoped_kernels_are_gone_after_the_block():
+    """After the block (and after an error inside it), the Meta kernel of mul is torch's
+    own again."""
+    a = torch.ones(2, 3, device="meta")
+    with pytest.raises(RuntimeError, match="inside"):
+        with fast_zero_tangents():
+            raise RuntimeError("inside")
+    calls = _reference_calls(lambda: torch.mul(a, a))
+    assert calls > 0
