@@ -112,24 +112,39 @@ def durations_to_knots(durations: torch.Tensor, t0: float | torch.Tensor = 0.0) 
         raise ValueError(
             f"durations must be positive, got min {durations.detach().min().item():.3g}"
         )
-    zero = torch.zeros_like(durations[..., :1])
-    cum = torch.cat([zero, torch.cumsum(durations, dim=-1)], dim=-1)
-    # Subtracting the same cumulative entry makes t_2 == t0 exactly in floating point.
-    knots = cum - cum[..., 2:3]
+    knots = _relative_knots(durations)
     t0 = torch.as_tensor(t0, dtype=knots.dtype, device=knots.device)
     return knots + t0[..., None]
 
 
+def _relative_knots(durations: torch.Tensor) -> torch.Tensor:
+    """Unchecked core of :func:`durations_to_knots` with t0 = 0: linear in the durations,
+    so it maps their tangents to the knots' too."""
+    zero = torch.zeros_like(durations[..., :1])
+    cum = torch.cat([zero, torch.cumsum(durations, dim=-1)], dim=-1)
+    # Subtracting the same cumulative entry makes t_2 == t0 exactly in floating point.
+    return cum - cum[..., 2:3]
+
+
 def _basis(knots: torch.Tensor, segment: torch.Tensor, t: torch.Tensor):
     """Unchecked core of :func:`basis`; knots (B, n_knots), segment and t (B, T)."""
+    return _basis_terms(knots, segment, t)[0]
+
+
+def _basis_terms(knots, segment, t, dknots=None, dt=None):
+    """`_basis` and, given tangents dknots (K, B, n_knots) and dt (K, B, T) of the knots
+    and the times, the basis functions' tangents (K, B, T, 4) by the written-out forward
+    mode of the same 8-term formula: (M, dM, ddM), None or (dM_t, ddM_t, dddM_t)."""
     opts = dict(dtype=knots.dtype, device=knots.device)
     dev = knots.device
     batch = torch.arange(knots.shape[0], device=dev)[:, None, None]
-    w = knots[batch, segment[..., None] + torch.arange(6, device=dev)]  # (B, T, 6)
+    local = segment[..., None] + torch.arange(6, device=dev)           # (B, T, 6)
+    w = knots[batch, local]                                            # (B, T, 6)
     roots = torch.tensor(_TERM_ROOTS, device=dev)
     den = torch.tensor(_TERM_DEN, device=dev)
     sign = torch.tensor(_TERM_SIGN, **opts)
-    coef = sign / (w[..., den[..., 0]] - w[..., den[..., 1]]).prod(-1)  # (B, T, 8)
+    gap = w[..., den[..., 0]] - w[..., den[..., 1]]                    # (B, T, 8, 3)
+    coef = sign / gap.prod(-1)  # (B, T, 8)
     x = t[..., None, None] - w[..., roots]  # (B, T, 8, 3): linear factors (t - root)
     x0, x1, x2 = x.unbind(-1)
     val = x0 * x1 * x2
@@ -138,7 +153,27 @@ def _basis(knots: torch.Tensor, segment: torch.Tensor, t: torch.Tensor):
     # Sum the 8 terms into the 4 basis functions.
     to_basis = torch.zeros(8, 4, **opts)
     to_basis[torch.arange(8, device=dev), torch.tensor(_TERM_BASIS, device=dev)] = 1.0
-    return tuple((coef * v) @ to_basis for v in (val, d1, d2))
+    out = tuple((coef * v) @ to_basis for v in (val, d1, d2))
+    if dknots is None:
+        return out, None
+    dw = dknots[:, batch, local]                                       # (K, B, T, 6)
+    dcoef = -coef * ((dw[..., den[..., 0]] - dw[..., den[..., 1]]) / gap).sum(-1)
+    dx = dt[..., None, None] - dw[..., roots]                          # (K, B, T, 8, 3)
+    e0, e1, e2 = dx.unbind(-1)
+    dval = e0 * x1 * x2 + x0 * e1 * x2 + x0 * x1 * e2
+    dd1 = e1 * x2 + x1 * e2 + e0 * x2 + x0 * e2 + e0 * x1 + x0 * e1
+    dd2 = 2.0 * (e0 + e1 + e2)
+    # the 8 terms summed into the 4 functions elementwise (a product with to_basis would
+    # take its kernel by the batch's size, and a variant's tangents must not depend on it)
+    tangents = tuple(_sum_terms(dcoef * v + coef * dv)
+                     for v, dv in ((val, dval), (d1, dd1), (d2, dd2)))
+    return out, tangents
+
+
+def _sum_terms(terms: torch.Tensor) -> torch.Tensor:
+    """(..., 8) terms -> (..., 4) basis functions (`_TERM_BASIS`), elementwise."""
+    return torch.stack([terms[..., 0], terms[..., 1] + terms[..., 2] + terms[..., 3],
+                        terms[..., 4] + terms[..., 5] + terms[..., 6], terms[..., 7]], -1)
 
 
 def _prepare_segment(segment: torch.Tensor, batch: int, t: torch.Tensor, n_seg: int):
@@ -294,15 +329,24 @@ def segment_sample_times(knots: torch.Tensor, n_samp: int, include_end: bool = F
     n_seg = _check_knots(knots)
     if int(n_samp) != n_samp or n_samp < 1:
         raise ValueError(f"n_samp must be a positive integer, got {n_samp}")
+    t = _sample_times(knots, n_samp, include_end)
+    segment = torch.arange(n_seg, device=knots.device).repeat_interleave(n_samp)
+    if include_end:
+        segment = torch.cat([segment, segment.new_tensor([n_seg - 1])])
+    return t, segment
+
+
+def _sample_times(knots: torch.Tensor, n_samp: int, include_end: bool) -> torch.Tensor:
+    """Unchecked core of :func:`segment_sample_times`, the times only: linear in the knots,
+    so it maps the knots' tangents (..., n_knots) to the times' too."""
+    n_seg = knots.shape[-1] - 5
     start = knots[..., 2 : n_seg + 2, None]
     width = knots[..., 3 : n_seg + 3, None] - start
     frac = torch.arange(n_samp, dtype=knots.dtype, device=knots.device) / n_samp
     t = (start + frac * width).flatten(-2)
-    segment = torch.arange(n_seg, device=knots.device).repeat_interleave(n_samp)
     if include_end:
         t = torch.cat([t, knots[..., n_seg + 2 : n_seg + 3]], dim=-1)
-        segment = torch.cat([segment, segment.new_tensor([n_seg - 1])])
-    return t, segment
+    return t
 
 
 def uniform_times(knots: torch.Tensor, rate_hz: float) -> torch.Tensor:

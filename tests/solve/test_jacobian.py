@@ -134,3 +134,50 @@ def test_the_scoped_kernels_are_gone_after_the_block():
             raise RuntimeError("inside")
     calls = _reference_calls(lambda: torch.mul(a, a))
     assert calls > 0
+
+
+@pytest.mark.parametrize("static_ends", ["exact", "constraint"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_sample_tangents_equal_functorch_forward_mode(static_ends, dtype):
+    """The written-out forward mode of the samples (control points by the basis matrix,
+    knot gaps through the knots, the times and the basis functions) gives functorch's
+    vmapped jvp of problem.sample_state, for two variants of different slopes and variable
+    scalings, along seeds that mix control points and knot gaps."""
+    from dataclasses import replace
+
+    from .test_solver import SMALL
+
+    skel = load_skeleton(dtype=dtype)
+    P = small_problem(skel, slopes=(0.0, 0.2),
+                      settings=replace(SMALL, static_ends=static_ends))
+    P.lever = P.lever * torch.tensor([[1.0], [1.7]], dtype=dtype)   # distinct variants
+    g = torch.Generator().manual_seed(3)
+    x = (initial_guess(P) + 0.05 * torch.randn(P.B, P.n_var, generator=g,
+                                               dtype=torch.float64).to(dtype))
+    seeds = torch.randn(6, P.n_var, generator=g, dtype=torch.float64).to(dtype)
+    want_state, want = torch.func.vmap(
+        lambda v: torch.func.jvp(P.sample_state, (x,), (v.expand_as(x),)),
+        out_dims=(None, 0))(seeds)
+    state, got = jacobian.sample_tangents(P, x, seeds)
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5,
+                                                                          atol=1e-5)
+    for a, b in zip(state, want_state, strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(got, want, strict=True):
+        assert a.shape == b.shape and a.dtype == dtype
+        torch.testing.assert_close(a, b, rtol=tol["rtol"],
+                                   atol=tol["atol"] * float(b.abs().max()))
+
+
+def test_sample_tangents_of_a_batch_are_each_variant_alone_bit_for_bit():
+    """A variant's sample tangents do not depend on the batch it is formed in (the solver's
+    batched-equals-alone guarantee rests on it): equal bit for bit to the variant alone."""
+    P = small_problem(load_skeleton(), slopes=(0.0, 0.15, 0.3))
+    g = torch.Generator().manual_seed(5)
+    x = initial_guess(P) + 0.01 * torch.randn(P.B, P.n_var, generator=g, dtype=torch.float64)
+    seeds = torch.randn(7, P.n_var, generator=g, dtype=torch.float64)
+    _, both = jacobian.sample_tangents(P, x, seeds)
+    for b in range(P.B):
+        _, alone = jacobian.sample_tangents(P.select([b]), x[b:b + 1], seeds)
+        for a, c in zip(both, alone, strict=True):
+            assert torch.equal(a[:, b], c[:, 0])

@@ -284,13 +284,23 @@ class GaitProblem:
         free = ctrl * self.lever[..., None]
         return torch.cat([free.flatten(1), z_s, z_o], -1)
 
+    def control_points(self, x: torch.Tensor) -> torch.Tensor:
+        """x (..., B, n_var) -> the splines' control points (..., B, D, n_ctrl) [rad, m].
+
+        Linear in x (the knot gaps, x's last G + 4 entries, play no part), so it maps a
+        tangent of x to the control points' tangent too."""
+        nc = self.D * self.n_free
+        ctrl = x[..., :nc].unflatten(-1, (self.D, self.n_free)) / self.lever[..., None]
+        if self.settings.static_ends == "exact":
+            end = (*ctrl.shape[:-1], 3)
+            ctrl = torch.cat([ctrl[..., :1].expand(end), ctrl[..., 1:-1],
+                              ctrl[..., -1:].expand(end)], -1)
+        return ctrl
+
     def unpack(self, x: torch.Tensor):
         """x (B, n_var) -> ctrl (B, D, n_ctrl), stage durations (B, G), outer gaps (B, 4)."""
         nc = self.D * self.n_free
-        ctrl = x[:, :nc].reshape(-1, self.D, self.n_free) / self.lever[..., None]
-        if self.settings.static_ends == "exact":
-            ctrl = torch.cat([ctrl[..., :1].expand(-1, -1, 3), ctrl[..., 1:-1],
-                              ctrl[..., -1:].expand(-1, -1, 3)], -1)
+        ctrl = self.control_points(x)
         k = self.settings.segments_per_stage
         d_stage = self.d_min[:, None] + F.softplus(x[:, nc:nc + self.G])
         d_outer = self.d_min[:, None] / k + F.softplus(x[:, nc + self.G:])
@@ -298,10 +308,14 @@ class GaitProblem:
 
     def knots(self, d_stage: torch.Tensor, d_outer: torch.Tensor) -> torch.Tensor:
         """(B, G), (B, 4) -> knots (B, n_seg + 5), the simulated interval starting at t = 0."""
+        return spline.durations_to_knots(self.knot_gaps(d_stage, d_outer))
+
+    def knot_gaps(self, d_stage: torch.Tensor, d_outer: torch.Tensor) -> torch.Tensor:
+        """(..., G) stage durations, (..., 4) outer gaps -> (..., n_seg + 4) knot gaps [s]:
+        each stage's k segments share its duration. Linear (it maps tangents too)."""
         k = self.settings.segments_per_stage
         seg = (d_stage / k).repeat_interleave(k, dim=-1)
-        gaps = torch.cat([d_outer[:, :2], seg, d_outer[:, 2:]], -1)
-        return spline.durations_to_knots(gaps)
+        return torch.cat([d_outer[..., :2], seg, d_outer[..., 2:]], -1)
 
     # ------------------------------------------------------------------ evaluation
     def sample_state(self, x: torch.Tensor):

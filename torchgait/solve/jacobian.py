@@ -36,6 +36,8 @@ import contextlib
 
 import torch
 
+from .. import spline
+
 MODES = ("pointwise", "colours", "direct")
 
 # ------------------------------------------------------------ the zero tangents' shapes
@@ -93,6 +95,57 @@ def fast_zero_tangents():
         yield
 
 
+def sample_tangents(problem, x: torch.Tensor, seeds: torch.Tensor):
+    """problem.sample_state(x) and its tangents along the seeds (K, n): (state, dstate),
+    state = (q, qd, qdd (B, N, D), d_stage (B, G), t (B, N)) and dstate the same with a
+    leading K, as functorch's vmapped jvp gives them, by the written-out forward mode.
+
+    x's control-point part enters the samples linearly: at fixed knots, q = S c with S
+    (B, N, n_ctrl) the basis functions' matrix (4 per row) and c the control points (mapped
+    from x as `GaitProblem.control_points` does), so a seed's share is S times its control
+    points, one batched product for every seed. The knot-gap part (softplus) moves the knots
+    (linear in the gaps), the sample times (linear in the knots) and so the basis functions
+    (`spline._basis_terms`); it is formed along the G + 4 gap columns' unit vectors and each
+    seed combines them. On the level walk (134 colours) 2 ms against 13 ms for functorch's
+    vmapped jvp, whose 0.1 ms or so per operator made it overhead-bound.
+    """
+    B, n = x.shape
+    nc, G = problem.D * problem.n_free, problem.G
+    state = problem.sample_state(x)
+    ctrl, d_stage, d_outer = problem.unpack(x)
+    seg = problem.sample_segment                                         # (N,)
+    near = (seg[:, None] + torch.arange(4, device=seg.device)).expand(B, -1, -1)  # (B, N, 4)
+    # the gap columns' unit tangents (U = G + 4): d = d_min + softplus(z), dd = sigmoid(z)
+    unit = torch.eye(n - nc, dtype=x.dtype, device=x.device)[:, None]   # (U, 1, U)
+    dz = torch.sigmoid(x[:, nc:]) * unit                                 # (U, B, U)
+    dknots = spline._relative_knots(problem.knot_gaps(dz[..., :G], dz[..., G:]))
+    dt = spline._sample_times(dknots, problem.settings.samples_per_segment, include_end=True)
+    basis, dbasis = spline._basis_terms(problem.knots(d_stage, d_outer), near[..., 0],
+                                        state[4], dknots, dt)
+    ctrl_t = problem.control_points(seeds[:, None, :])                   # (K, B|1, D, n_ctrl)
+    K, D, N = ctrl_t.shape[0], ctrl_t.shape[2], near.shape[1]
+    ctrl_t = ctrl_t.expand(K, B, D, -1)
+    sg = seeds[:, nc:]                                                   # (K, U)
+    out = [x.new_empty(K, B, N, D) for _ in range(3)]
+    dd_stage, dt_k = x.new_empty(K, B, G), x.new_empty(K, B, N)
+    # the products one variant at a time: BLAS picks kernels by the operands' shapes, and a
+    # variant's tangents must not depend on its batch
+    for b in range(B):
+        # (n_ctrl, K D), contiguous whatever B (a view of other strides at B = 1 would get
+        # another kernel)
+        cols = ctrl_t[:, b].permute(2, 0, 1).contiguous().view(-1, K * D)
+        for i, (m, dm) in enumerate(zip(basis, dbasis, strict=True)):
+            S = x.new_zeros(N, ctrl.shape[-1]).scatter_(-1, near[b], m[b])  # (N, n_ctrl)
+            dS = x.new_zeros(dm.shape[0], N, ctrl.shape[-1]).scatter_(
+                -1, near[b].expand(dm.shape[0], -1, -1), dm[:, b])       # (U, N, n_ctrl)
+            gap = (dS @ ctrl[b].t()).flatten(1)                          # (U, N D)
+            out[i][:, b] = ((S @ cols).view(N, K, D).transpose(0, 1)
+                            + (sg @ gap).view(K, N, D))
+        dd_stage[:, b] = sg @ dz[:, b, :G]
+        dt_k[:, b] = sg @ dt[:, b]
+    return state, (*out, dd_stage, dt_k)
+
+
 def compressed_jacobian(problem, x: torch.Tensor, seeds: torch.Tensor, outer,
                         mode: str = "pointwise") -> tuple[torch.Tensor, torch.Tensor]:
     """F = outer(problem.evaluate(x)) and its directional derivatives along the seeds.
@@ -120,8 +173,7 @@ def _compressed_jacobian(problem, x, seeds, outer, mode):
         return vmap(lambda t: jvp(fun, (x,), (t.expand_as(x),)), out_dims=(None, 0))(seeds)
 
     # x -> samples: (q, qd, qdd, d_stage, t) and their tangents along each seed (K, ...)
-    state, dstate = vmap(lambda v: jvp(problem.sample_state, (x,), (v.expand_as(x),)),
-                         out_dims=(None, 0))(seeds)
+    state, dstate = sample_tangents(problem, x, seeds)
     q, qd, qdd = state[:3]
     if mode == "colours":
         body0, (dbody,) = problem.body_jvp(q, qd, qdd, dstate[:3])
@@ -165,4 +217,4 @@ def _compressed_jacobian(problem, x, seeds, outer, mode):
     return vmap(jvp_one, out_dims=(None, 0))(*dstate, dbody)
 
 
-__all__ = ["MODES", "compressed_jacobian", "fast_zero_tangents"]
+__all__ = ["MODES", "compressed_jacobian", "fast_zero_tangents", "sample_tangents"]
