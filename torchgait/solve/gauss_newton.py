@@ -53,6 +53,7 @@ _PATTERN_NOISE = 0.05
 _PATTERN_SIGNIFICANT = 1e-10
 # the LM's sparse Jacobians are formed this many variants at a time (`_LSQ.sparse_jacobian`)
 JACOBIAN_CHUNK = 4
+_DENSE_CHUNK = 512       # unit vectors per forward pass of the pattern's dense Jacobians
 
 
 # the LM's normal equations, factorisations and steps are formed in this dtype whatever the
@@ -158,9 +159,11 @@ def significant_pattern(problem, x: torch.Tensor, outer,
             if pattern_holds(problem, xp, outer, J, seed, colors=colors, typical=typical):
                 continue
             colors = None
-        # the dense Jacobian, by the pointwise chain rule along the unit vectors (all at
-        # once: in chunks, the body's derivatives would be found once per chunk)
-        Jp = compressed_jacobian(problem, xp, eye, outer)[1][:, 0].t().abs()
+        # the dense Jacobian, by the pointwise chain rule along the unit vectors, in chunks
+        # of _DENSE_CHUNK: each chunk finds the body's derivatives again, but its tangents
+        # (chunk x M) stay in cache (level walk: 0.22 s in chunks of 512, 0.43 s at once)
+        Jp = torch.cat([compressed_jacobian(problem, xp, eye[i:i + _DENSE_CHUNK], outer)[1][:, 0]
+                        for i in range(0, eye.shape[0], _DENSE_CHUNK)]).t().abs()
         # entries that vanish in exact arithmetic (an outer knot gap seen through the equal
         # control points of a static end, say, or a whole row that a static end holds at
         # zero) come out as 0 or as 1e-17 depending on the point and the body; counting
