@@ -438,6 +438,9 @@ def main(argv=None) -> int:
     if not out.parent.is_dir():
         ap.error(f"--out {args.out!r}: the folder {str(out.parent)!r} does not exist")
     raw = out.with_suffix(".json")
+    if raw == out:
+        ap.error(f"--out {args.out!r} ends in .json, the name of the raw numbers beside the "
+                 f"report: give the report's file name (e.g. {str(out.with_suffix('.md'))!r})")
     if args.peers == ["none"]:
         args.peers = []
     for d in args.dtype:

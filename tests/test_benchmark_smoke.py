@@ -50,7 +50,8 @@ def test_sweep_grid_has_b_variants(bench):
 
 
 def test_benchmark_refuses_an_out_it_cannot_write_before_solving(bench, tmp_path, capsys):
-    for bad, why in ((tmp_path, "is a directory"), (tmp_path / "no" / "B.md", "does not exist")):
+    for bad, why in ((tmp_path, "is a directory"), (tmp_path / "no" / "B.md", "does not exist"),
+                     (tmp_path / "B.json", "ends in .json")):
         with pytest.raises(SystemExit) as e:
             bench.main(["--tiny", "--batches", "1", "--peers", "none", "--out", str(bad)])
         assert e.value.code == 2

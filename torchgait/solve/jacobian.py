@@ -13,7 +13,8 @@ vectors for a dense Jacobian) can be formed three ways, equal to rounding:
 - "direct": functorch's forward mode (`torch.func.jvp`, vmapped over the K seeds) through
   the whole of F. On these small tensors the functorch layers cost about 0.1 ms per
   operator, so it is overhead-bound.
-- "colours": the ends by functorch's forward mode along the K seeds, the body by the
+- "colours": the samples' tangents by the written-out forward mode (`sample_tangents`),
+  the constraints' by functorch's forward mode along the K seeds, the body by the
   written-out forward mode (`GaitProblem.body_jvp`: kinematics_jvp and igf_wrench_jvp,
   plain tensor operations with the K tangents as a leading dimension).
 - "pointwise" (the default): as "colours", but the body's derivatives are taken by each of
@@ -27,7 +28,10 @@ vectors for a dense Jacobian) can be formed three ways, equal to rounding:
 
 On the level walk (B = 1, 134 colours, 2 cores) the three took about 280 / 170 / 125 ms
 with the pointwise body derivatives from the recursion; in closed form the pointwise one
-takes 91 ms (fastest of 30 calls; 166 ms before, measured side by side).
+takes 91 ms (fastest of 30 calls; 166 ms before, measured side by side). With the zero
+tangents' plain Meta kernels (`fast_zero_tangents`) and the samples' tangents written out,
+an LM Jacobian in the level walk's solve takes 47 ms on average against 69 ms before
+(scripts/profile_solve.py, two runs of each alternating; docs/benchmark_notes.md).
 """
 
 from __future__ import annotations
