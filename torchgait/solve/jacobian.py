@@ -48,25 +48,25 @@ MODES = ("pointwise", "colours", "direct")
 # In forward mode, a binary op between a tensor that has a tangent and one that has none
 # (x * c, x + 1.0; nearly every constant of the model and the constraints) gives the
 # constant an efficient zero tangent (a ZeroTensor), and ATen's ZeroTensor kernels of add,
-# sub, mul, div (and the boxed fallback, linalg_cross's) find their result's shape and dtype
-# by running the op on the Meta device. torch registers its Python references (torch._refs) as those Meta kernels: about
-# 0.2 ms a call, and the first call imports torch._dynamo (about a second). One Jacobian of
-# the paper's walk makes 56 such calls, 14 ms of its 81 ms (measured side by side, torch
-# 2.13 on 2 cores). While a Jacobian is formed, `binary_meta` stands in for them: the
-# broadcast shape and torch.result_type, which is what those references give for these ops
-# (tests/solve/test_jacobian.py compares the two). The override is scoped (torch.library's scoped
-# registration, undone on exit, nested scopes stack) and can be turned off with
-# FAST_ZERO_TANGENTS = False.
+# sub, mul, div (and the boxed fallback, linalg_cross's) find their result's shape and
+# dtype by running the op on the Meta device. torch registers its Python references
+# (torch._refs) as those Meta kernels: about 0.2 ms a call, and the first call imports
+# torch._dynamo (about a second). One Jacobian of the paper's walk makes 56 such calls,
+# 14 ms of its 81 ms (measured side by side, torch 2.13 on 2 cores). While a Jacobian is
+# formed, `binary_meta` stands in for them: the broadcast shape and torch.result_type,
+# which is what those references give for these ops (tests/solve/test_jacobian.py compares
+# the two). The override is scoped (torch.library's scoped registration, undone on exit;
+# nested scopes stack, and another thread's meta computations inside the scope see the
+# plain kernel too) and can be turned off with FAST_ZERO_TANGENTS = False.
 FAST_ZERO_TANGENTS = True
 _BINARY_OPS = ("add.Tensor", "sub.Tensor", "mul.Tensor", "div.Tensor", "linalg_cross")
 
 
 def binary_meta(a, b, *, true_division: bool = False) -> torch.Tensor:
-    """The Meta result of add / sub / mul / div (.Tensor overloads) and linalg_cross
-    of a and b (tensors, or
-    Python numbers, as which the dispatcher hands a wrapped number to a Python kernel): an
-    empty meta tensor of their broadcast shape and promoted dtype (floating for
-    true_division)."""
+    """The Meta result of add / sub / mul / div (.Tensor overloads) and linalg_cross of a
+    and b (tensors, or Python numbers, as which the dispatcher hands a wrapped number to a
+    Python kernel): an empty meta tensor of their broadcast shape and promoted dtype
+    (floating for true_division)."""
     dtype = torch.result_type(a, b)
     if true_division and not (dtype.is_floating_point or dtype.is_complex):
         dtype = torch.get_default_dtype()
@@ -110,7 +110,7 @@ def sample_tangents(problem, x: torch.Tensor, seeds: torch.Tensor):
     points, one batched product for every seed. The knot-gap part (softplus) moves the knots
     (linear in the gaps), the sample times (linear in the knots) and so the basis functions
     (`spline._basis_terms`); it is formed along the G + 4 gap columns' unit vectors and each
-    seed combines them. On the level walk (134 colours) 2 ms against 13 ms for functorch's
+    seed combines them. On the level walk (134 colours) 5 ms against 13 ms for functorch's
     vmapped jvp, whose 0.1 ms or so per operator made it overhead-bound.
     """
     B, n = x.shape
