@@ -127,13 +127,21 @@ def test_a_jacobian_runs_no_python_reference_and_gives_the_same_values(monkeypat
 
 def test_the_scoped_kernels_are_gone_after_the_block():
     """After the block (and after an error inside it), the Meta kernel of mul is torch's
-    own again."""
+    own again; two scopes that end out of order (two threads' Jacobians) keep the plain
+    kernel until the last one ends."""
     a = torch.ones(2, 3, device="meta")
     with pytest.raises(RuntimeError, match="inside"):
         with fast_zero_tangents():
+            assert _reference_calls(lambda: torch.mul(a, a)) == 0
             raise RuntimeError("inside")
-    calls = _reference_calls(lambda: torch.mul(a, a))
-    assert calls > 0
+    assert _reference_calls(lambda: torch.mul(a, a)) > 0
+    first, second = fast_zero_tangents(), fast_zero_tangents()
+    first.__enter__()
+    second.__enter__()
+    first.__exit__(None, None, None)
+    assert _reference_calls(lambda: torch.mul(a, a)) == 0
+    second.__exit__(None, None, None)
+    assert _reference_calls(lambda: torch.mul(a, a)) > 0
 
 
 @pytest.mark.parametrize("static_ends", ["exact", "constraint"])
