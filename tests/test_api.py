@@ -284,6 +284,24 @@ def test_a_worker_that_dies_is_an_error_not_a_hang():
     assert time.perf_counter() - t0 < 120
 
 
+def test_workers_started_from_a_starting_worker_name_the_main_guard(monkeypatch):
+    """A script without an `if __name__ == "__main__":` guard calls solve_in_processes
+    again in each spawned worker as it starts; there the call says what is wrong instead
+    of spawning (which multiprocessing refuses with a bootstrapping error)."""
+    import multiprocessing
+
+    import pytest
+
+    from torchgait.api import solve_in_processes
+
+    variants = expand_variants(config_from_dict(TINY))
+    monkeypatch.setattr(multiprocessing.current_process(), "_inheriting", True,
+                        raising=False)
+    with pytest.raises(RuntimeError, match=r'while a worker process was starting.*'
+                                           r'if __name__ == "__main__":'):
+        solve_in_processes(variants, 2, threads=1)
+
+
 def test_workers_are_refused_on_a_gpu():
     import pytest
 

@@ -247,6 +247,14 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        # a spawned worker runs the main script again while it starts (multiprocessing's
+        # own check has this test): without a guard that script lands here
+        raise RuntimeError(
+            f"solve_in_processes (workers = {workers}) was called while a worker process "
+            f"was starting: the workers are spawned and import the main script, so a script "
+            f"that starts them must put its top-level code under "
+            f"`if __name__ == \"__main__\":`")
     t0 = time.perf_counter()
     device = torch.device(device or variants[0].config.run.device)
     if device.type != "cpu":
@@ -279,7 +287,10 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
                     f"a worker process died while variants {idx[0]}..{idx[-1]} were being "
                     f"solved ({ended} of {P.B} variants had ended); a worker killed by "
                     f"the system for lack of memory is the usual cause: try fewer workers "
-                    f"(run.workers = {workers}) or smaller batches") from e
+                    f"(run.workers = {workers}) or smaller batches. A worker that dies as "
+                    f"it starts (the errors above, if any) is often a script without an "
+                    f"`if __name__ == \"__main__\":` guard: the workers are spawned and "
+                    f"import the main script") from e
             parts.append((idx, x0_chunk, r))
             if on_chunk is not None:
                 on_chunk(idx, Solution(P.select(idx), replace(r, wall_time=wall),
