@@ -132,9 +132,10 @@ def _basis(knots: torch.Tensor, segment: torch.Tensor, t: torch.Tensor):
 
 
 def _basis_terms(knots, segment, t, dknots=None, dt=None):
-    """`_basis` and, given tangents dknots (K, B, n_knots) and dt (K, B, T) of the knots
-    and the times, the basis functions' tangents (K, B, T, 4) by the written-out forward
-    mode of the same 8-term formula: (M, dM, ddM), None or (dM_t, ddM_t, dddM_t)."""
+    """`_basis` of knots (B, n_knots), segment (B, T) long and t (B, T), and, given
+    tangents dknots (K, B, n_knots) and dt (K, B, T) of the knots and the times, the basis
+    functions' tangents by the written-out forward mode of the same 8-term formula.
+    Returns ((M, dM, ddM), each (B, T, 4); None or their tangents, each (K, B, T, 4))."""
     opts = dict(dtype=knots.dtype, device=knots.device)
     dev = knots.device
     batch = torch.arange(knots.shape[0], device=dev)[:, None, None]

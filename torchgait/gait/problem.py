@@ -318,13 +318,20 @@ class GaitProblem:
         return torch.cat([d_outer[..., :2], seg, d_outer[..., 2:]], -1)
 
     # ------------------------------------------------------------------ evaluation
-    def sample_state(self, x: torch.Tensor):
-        """x (B, n_var) -> q, qd, qdd (B, N, D) at the optimiser's samples, the stage
-        durations (B, G) and the sample times t (B, N)."""
+    def sample_splines(self, x: torch.Tensor):
+        """x (B, n_var) -> the splines at the optimiser's samples: control points
+        (B, D, n_ctrl), stage durations (B, G), knots (B, n_seg + 5) and sample times
+        t (B, N) (segments: `sample_segment`)."""
         ctrl, d_stage, d_outer = self.unpack(x)
         knots = self.knots(d_stage, d_outer)
         t, _ = spline.segment_sample_times(knots, self.settings.samples_per_segment,
                                           include_end=True)
+        return ctrl, d_stage, knots, t
+
+    def sample_state(self, x: torch.Tensor):
+        """x (B, n_var) -> q, qd, qdd (B, N, D) at the optimiser's samples, the stage
+        durations (B, G) and the sample times t (B, N)."""
+        ctrl, d_stage, knots, t = self.sample_splines(x)
         q, qd, qdd = spline.evaluate(ctrl, knots, t, self.sample_segment)
         return q, qd, qdd, d_stage, t
 

@@ -115,17 +115,16 @@ def sample_tangents(problem, x: torch.Tensor, seeds: torch.Tensor):
     """
     B, n = x.shape
     nc, G = problem.D * problem.n_free, problem.G
-    state = problem.sample_state(x)
-    ctrl, d_stage, d_outer = problem.unpack(x)
+    ctrl, d_stage, knots, t = problem.sample_splines(x)
     seg = problem.sample_segment                                         # (N,)
+    state = (*spline.evaluate(ctrl, knots, t, seg), d_stage, t)          # sample_state(x)
     near = (seg[:, None] + torch.arange(4, device=seg.device)).expand(B, -1, -1)  # (B, N, 4)
     # the gap columns' unit tangents (U = G + 4): d = d_min + softplus(z), dd = sigmoid(z)
     unit = torch.eye(n - nc, dtype=x.dtype, device=x.device)[:, None]   # (U, 1, U)
     dz = torch.sigmoid(x[:, nc:]) * unit                                 # (U, B, U)
     dknots = spline._relative_knots(problem.knot_gaps(dz[..., :G], dz[..., G:]))
     dt = spline._sample_times(dknots, problem.settings.samples_per_segment, include_end=True)
-    basis, dbasis = spline._basis_terms(problem.knots(d_stage, d_outer), near[..., 0],
-                                        state[4], dknots, dt)
+    basis, dbasis = spline._basis_terms(knots, seg.expand(B, -1), t, dknots, dt)
     ctrl_t = problem.control_points(seeds[:, None, :])                   # (K, B|1, D, n_ctrl)
     K, D, N = ctrl_t.shape[0], ctrl_t.shape[2], near.shape[1]
     ctrl_t = ctrl_t.expand(K, B, D, -1)
