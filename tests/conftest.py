@@ -1,9 +1,12 @@
 """Fixtures shared by the top-level tests."""
 
 import importlib.util
+import os
 from pathlib import Path
 
 import pytest
+
+from torchgait import cache
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,3 +20,17 @@ def load_script():
         spec.loader.exec_module(mod)
         return mod
     return load
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_cache_dir(tmp_path_factory):
+    """The tests' on-disk cache (torchgait/cache.py) is a directory of their own, not the
+    user's (set in the environment, so that spawned workers use it too)."""
+    old = os.environ.get(cache.ENV)
+    path = tmp_path_factory.mktemp("torchgait-cache")
+    os.environ[cache.ENV] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop(cache.ENV, None)
+    else:
+        os.environ[cache.ENV] = old

@@ -315,7 +315,7 @@ def test_compressed_jacobian_in_float32_follows_float64(mode):
                                atol=1e-3 * float(ref.abs().max()))
 
 
-def test_jacobian_pattern_does_not_depend_on_the_variant_that_finds_it(skel):
+def test_jacobian_pattern_does_not_depend_on_the_variant_that_finds_it(skel, monkeypatch):
     """The structural pattern (and so the colouring, and every Jacobian value after it) is
     found once per structure, from whichever variant a process meets first; it must be the
     same for a level walk and for a shorter body on an incline. (Found at the guess, it used
@@ -327,6 +327,7 @@ def test_jacobian_pattern_does_not_depend_on_the_variant_that_finds_it(skel):
     from torchgait.model.anthropometry import Anthropometry, scale_skeleton
 
     gn = importlib.import_module("torchgait.solve.gauss_newton")
+    monkeypatch.setattr(gn, "STORE_PATTERNS", False)     # found afresh each time, not loaded
     pats = []
     for body, slope in ((skel, 0.0), (scale_skeleton(skel, [Anthropometry(stature=1.55)]), 0.15)):
         P = small_problem(body, slopes=(slope,))

@@ -36,6 +36,7 @@ from dataclasses import replace
 
 import torch
 
+from .. import cache
 from ..gait.problem import COST_TERMS
 from .coloring import greedy_coloring
 from .jacobian import compressed_jacobian
@@ -54,6 +55,10 @@ _PATTERN_SIGNIFICANT = 1e-10
 # the LM's sparse Jacobians are formed this many variants at a time (`_LSQ.sparse_jacobian`)
 JACOBIAN_CHUNK = 4
 _DENSE_CHUNK = 512       # unit vectors per forward pass of the pattern's dense Jacobians
+# the structural patterns are kept in the on-disk cache (torchgait/cache.py; the environment
+# variable TORCHGAIT_CACHE_DIR names it or turns it off): a new process then checks the
+# stored pattern at one new point instead of finding it (level walk: 0.1 against 1.1 s)
+STORE_PATTERNS = True
 
 
 # the LM's normal equations, factorisations and steps are formed in this dtype whatever the
@@ -180,6 +185,38 @@ def significant_pattern(problem, x: torch.Tensor, outer,
     return J
 
 
+def _stored_pattern(key, problem, x: torch.Tensor, outer) -> torch.Tensor | None:
+    """The (M, n) bool pattern stored in the on-disk cache (torchgait/cache.py) under the
+    structure key, when there is one of the right shape and, for a float64 problem, it holds
+    at a new random point around x (1, n) (`pattern_holds`, seed _PATTERN_POINTS: one
+    coloured Jacobian and two directional derivatives, about a tenth of finding it); else
+    None. Below float64 the check cannot tell rounding from a missing entry, and the entry's
+    key (the structure, torchgait's source and torch's version) is what vouches for it."""
+    if not STORE_PATTERNS:
+        return None
+    stored = cache.load("lm_pattern", key)
+    try:
+        shape = tuple(int(v) for v in stored["shape"])
+        nz = stored["nonzero"].long()
+        J = torch.zeros(shape, dtype=torch.bool)
+        J[nz[:, 0], nz[:, 1]] = True
+    except Exception:       # absent (None) or not what `_pattern` stores
+        return None
+    J = J.to(x.device)
+    if shape[1] != x.shape[1] or not bool(J.any()):
+        return None
+    if x.dtype == torch.float64:
+        xp = x + _PATTERN_NOISE * torch.randn(
+            x.shape, generator=torch.Generator().manual_seed(_PATTERN_POINTS),
+            dtype=x.dtype).to(x.device)
+        try:
+            if not pattern_holds(problem, xp, outer, J, _PATTERN_POINTS):
+                return None
+        except (RuntimeError, IndexError):  # a pattern whose rows do not fit F
+            return None
+    return J
+
+
 class _LSQ:
     """The least-squares residual vector F(x) (B, M) of the AL merit, and its Jacobian."""
 
@@ -256,7 +293,12 @@ class _LSQ:
                                     one.x_final, one.mu, one.d_min, one.y_max, every_cost,
                                     lever=one.lever)
             fun = lambda ev: self.residual_of(pat_problem, ev, lam[:1], rho[:1], False)  # noqa: E731
-            J = significant_pattern(pat_problem, x[:1], fun)
+            J = _stored_pattern(key, pat_problem, x[:1], fun)
+            if J is None:
+                J = significant_pattern(pat_problem, x[:1], fun)
+                if STORE_PATTERNS:
+                    cache.save("lm_pattern", key, dict(
+                        shape=list(J.shape), nonzero=J.nonzero().to(torch.int32).cpu()))
             N, D = one.N, one.D
             widths = {"utp": 3 * N, "joint_acceleration": D * N, "total_time": 1}
             rows, start = {}, 0
