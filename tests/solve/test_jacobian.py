@@ -189,3 +189,44 @@ def test_sample_tangents_of_a_batch_are_each_variant_alone_bit_for_bit():
         _, alone = jacobian.sample_tangents(P.select([b]), x[b:b + 1], seeds)
         for a, c in zip(both, alone, strict=True):
             assert torch.equal(a[:, b], c[:, 0])
+
+
+def test_a_jacobian_given_the_body_at_its_point_is_the_same_bit_for_bit():
+    """The LM's Jacobian can take the body (kinematics and dynamics) from an evaluation at
+    the same point, the accepted trial's (`_LSQ.trial`, `sparse_jacobian(primal=...)`): the
+    values are those it finds by itself, for a batch in chunks (JACOBIAN_CHUNK) from
+    variants evaluated in another batch, and a chunk lacking one variant's body computes
+    them all."""
+    import importlib
+
+    from torchgait.gait.problem import take_variants
+    from torchgait.solve.gauss_newton import _LSQ
+    from torchgait.solve.penalty import SolverSettings
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    slopes = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25)
+    P = small_problem(load_skeleton(), slopes=slopes)
+    g = torch.Generator().manual_seed(2)
+    x = initial_guess(P) + 0.01 * torch.randn(P.B, P.n_var, generator=g, dtype=torch.float64)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(P.B, dtype=torch.bool))
+    lam, rho = 0.1 * torch.ones_like(r), torch.full((P.B,), 10.0, dtype=x.dtype)
+    F0, J0 = lsq.sparse_jacobian(P, x, lam, rho, clamp=False)
+    Ft, rt, body = lsq.trial(P, x, lam, rho, clamp=False)
+    assert torch.equal(Ft, F0) and torch.equal(rt, lsq.merit.residuals(P.evaluate(x)))
+    per = [tuple(take_variants(p, [b]) for p in body) for b in range(P.B)]
+    assert gn.JACOBIAN_CHUNK < P.B
+    calls = []
+    # the chunks' sub-problems are new objects: count the body's calls through the class
+    orig = type(P).body
+    for primal, computed in ((per, 0), (per[:5] + [None], 1)):
+        type(P).body = lambda self, *a, **k: (calls.append(1), orig(self, *a, **k))[1]
+        try:
+            calls.clear()
+            F1, J1 = lsq.sparse_jacobian(P, x, lam, rho, clamp=False, primal=primal)
+        finally:
+            type(P).body = orig
+        assert len(calls) == computed     # once for the chunk of variants 4 and 5
+        assert torch.equal(F1, F0)
+        for a, b in zip(J1, J0, strict=True):
+            assert torch.equal(a.values(), b.values())

@@ -665,6 +665,24 @@ def test_descent_settings_are_validated():
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_csr_rows_are_the_dense_rows(dtype):
+    """The active-set step's rows of a CSR matrix are the COO matrix's rows made dense, for
+    rows in any order, repeated, empty or the last."""
+    from torchgait.solve.gauss_newton import _csr_rows
+
+    g = torch.Generator().manual_seed(3)
+    dense = torch.randn(40, 17, generator=g, dtype=torch.float64).to(dtype)
+    dense[torch.rand(40, 17, generator=g) < 0.8] = 0
+    dense[5] = 0
+    J = dense.to_sparse_coo().coalesce()
+    for rows in ([0, 5, 39], [39, 2, 2, 7], [5], list(range(40))):
+        r = torch.tensor(rows)
+        got = _csr_rows(J.to_sparse_csr(), r)
+        assert got.dtype == dtype and torch.equal(got, J.index_select(0, r).to_dense())
+    assert _csr_rows(J.to_sparse_csr(), torch.tensor([], dtype=torch.long)).shape == (0, 17)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_cho_solve_equals_torch_cholesky_solve(dtype):
     """The LM's triangular-solve pair gives torch.cholesky_solve's result bit for bit on the
     CPU (the same two triangular solves), for one and for many right-hand sides."""

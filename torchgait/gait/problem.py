@@ -14,7 +14,7 @@ unit and the cost terms (B,); the solver turns them into a penalised objective.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import NamedTuple
 
 import torch
@@ -150,6 +150,23 @@ class BodyPieces(NamedTuple):
     yaw: torch.Tensor
     tangential: torch.Tensor
     normal: torch.Tensor
+
+
+def take_variants(pieces, index):
+    """A BodyPieces or Kinematics (every field a tensor with the B variants leading) of the
+    variants `index` (a list of ints or a long tensor): the same type, indexed fields."""
+    if isinstance(pieces, tuple):                   # BodyPieces (a NamedTuple)
+        return type(pieces)(*(f[index] for f in pieces))
+    return type(pieces)(**{f.name: getattr(pieces, f.name)[index] for f in fields(pieces)})
+
+
+def cat_variants(parts: list):
+    """BodyPieces or Kinematics of a few variants each -> one of them all, in order."""
+    first = parts[0]
+    if isinstance(first, tuple):
+        return type(first)(*(torch.cat(fs) for fs in zip(*parts, strict=True)))
+    return type(first)(**{f.name: torch.cat([getattr(p, f.name) for p in parts])
+                          for f in fields(first)})
 
 
 def _lever_arms(skel: Skeleton) -> torch.Tensor:
@@ -398,15 +415,18 @@ class GaitProblem:
         return body, [self._body_tangent(kin, kinematics_jvp(self.skel, kin, q, qd, qdd, *t))
                       for t in tangents]
 
-    def body_partials(self, q, qd, qdd):
+    def body_partials(self, q, qd, qdd, primal: tuple | None = None):
         """`body` and its derivatives by every coordinate at each instant: what
         body_jvp(q, qd, qdd, (e, None, None), (None, e, None), (None, None, e)) gives for the
         D unit tangents e, from the closed-form kinematics_partials instead of the recursion.
 
-        q, qd, qdd: (B, T, D). Returns (BodyPieces, [by q, by qd, by qdd]), each a BodyPieces
-        of (D, B, T, ...) derivatives, None for the fields that do not depend on that kind.
+        q, qd, qdd: (B, T, D); primal: what body(q, qd, qdd, full=True) returns, when the
+        caller has it (an evaluation at the same point: `Evaluation.body`, `.kin`), so that
+        it is not computed again. Returns (BodyPieces, [by q, by qd, by qdd]), each a
+        BodyPieces of (D, B, T, ...) derivatives, None for the fields that do not depend on
+        that kind.
         """
-        body, kin = self.body(q, qd, qdd, full=True)
+        body, kin = self.body(q, qd, qdd, full=True) if primal is None else primal
         return body, [self._body_tangent(kin, tk) for tk in kinematics_partials(self.skel, kin)]
 
     def _body_tangent(self, kin: Kinematics, tk) -> BodyPieces:

@@ -37,7 +37,7 @@ from dataclasses import replace
 import torch
 
 from .. import cache
-from ..gait.problem import COST_TERMS
+from ..gait.problem import COST_TERMS, cat_variants, take_variants
 from .coloring import greedy_coloring
 from .jacobian import compressed_jacobian
 from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
@@ -255,6 +255,13 @@ class _LSQ:
         """
         return self.residual_of(sub, sub.evaluate(x), lam, rho, clamp, raw)
 
+    def trial(self, sub, x, lam, rho, clamp: bool = True):
+        """`residual`(..., raw=True) and the body there: (F (B, M), r (B, R), (BodyPieces,
+        Kinematics) of sub.evaluate(x)), which a Jacobian at x can take (`sparse_jacobian`)."""
+        ev = sub.evaluate(x)
+        F, r = self.residual_of(sub, ev, lam, rho, clamp, raw=True)
+        return F, r, (ev.body, ev.kin)
+
     def residual_of(self, sub, ev, lam, rho, clamp: bool = True, raw: bool = False):
         """`residual` from an Evaluation ev of sub."""
         r = self.merit.residuals(ev)
@@ -310,9 +317,10 @@ class _LSQ:
         active = [rows[t] for t in COST_TERMS if sub.settings.cost_weights.get(t, 0)]
         return torch.cat([pat[r] for r in active] + [pat[n_cost:]], 0)
 
-    def _compressed(self, sub, x, lam, rho, clamp: bool = True
+    def _compressed(self, sub, x, lam, rho, clamp: bool = True, primal=None
                     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """F (B, M) and the column-compressed Jacobian Jc (K, B, M), one row per colour."""
+        """F (B, M) and the column-compressed Jacobian Jc (K, B, M), one row per colour;
+        primal: the body at x (`compressed_jacobian`), or None."""
         if self.colors is None:
             key = (_structure_key(sub), tuple(t for t in COST_TERMS
                                               if sub.settings.cost_weights.get(t, 0)))
@@ -327,7 +335,7 @@ class _LSQ:
         seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
         return compressed_jacobian(
             sub, x, seeds, lambda ev: self.residual_of(sub, ev, lam, rho, clamp),  # noqa: B023
-            self.s.lm_jacobian)
+            self.s.lm_jacobian, primal)
 
     def jacobian(self, sub, x, lam, rho) -> tuple[torch.Tensor, torch.Tensor]:
         """F (B, M) and the dense J (B, M, n) at x (B, n)."""
@@ -336,27 +344,32 @@ class _LSQ:
         J = Jc[self.colors].permute(1, 2, 0) * self.pattern.to(x.dtype)[None]
         return F, J
 
-    def sparse_jacobian(self, sub, x, lam, rho, clamp: bool = True):
+    def sparse_jacobian(self, sub, x, lam, rho, clamp: bool = True, primal=None):
         """F (B, M) and, per variant, J (M, n) as a coalesced sparse COO tensor; clamp as in
-        `residual`. J has under 1 % nonzeros.
+        `residual`. J has under 1 % nonzeros. primal: None, or per variant None or the
+        (BodyPieces, Kinematics) of one variant's evaluation at its x (`trial`'s third
+        value, taken with problem.take_variants): a chunk whose variants all have theirs
+        takes the body from them instead of computing it again.
 
         Formed JACOBIAN_CHUNK variants at a time: the compressed Jacobian and the forward
         mode's intermediates grow with B (K x B x M, 540 MB for 64 variants of the paper's
         walk), and a batch's variants are independent, so chunks give each variant the same
         Jacobian with a small working set."""
         B, c = x.shape[0], JACOBIAN_CHUNK
+        primal = [None] * B if primal is None else list(primal)
         if B <= c:
-            return self._sparse_chunk(sub, x, lam, rho, clamp)
+            return self._sparse_chunk(sub, x, lam, rho, clamp, _joined(primal))
         F, Js = [], []
         for i in range(0, B, c):
             f, j = self._sparse_chunk(sub.select(range(i, min(i + c, B))), x[i:i + c],
-                                      lam[i:i + c], rho[i:i + c], clamp)
+                                      lam[i:i + c], rho[i:i + c], clamp,
+                                      _joined(primal[i:i + c]))
             F.append(f)
             Js += j
         return torch.cat(F), Js
 
-    def _sparse_chunk(self, sub, x, lam, rho, clamp: bool):
-        F, Jc = self._compressed(sub, x, lam, rho, clamp)
+    def _sparse_chunk(self, sub, x, lam, rho, clamp: bool, primal=None):
+        F, Jc = self._compressed(sub, x, lam, rho, clamp, primal)
         r, c = self.nz_rows, self.nz_cols
         vals = Jc[self.colors[c], :, r]                          # (nnz, B)
         M, n = self.pattern.shape
@@ -472,7 +485,7 @@ class _LSQ:
             if rows.numel() <= low_rank:
                 fresh = rows[pos[rows] < 0]
                 if fresh.numel():
-                    Uf = Js.index_select(0, fresh).to_dense()      # (f, n)
+                    Uf = _csr_rows(Jcsr, fresh)                     # (f, n)
                     pos[fresh] = torch.arange(Uc.shape[0], Uc.shape[0] + fresh.numel(),
                                               device=F.device)
                     Uc = torch.cat([Uc, Uf])
@@ -498,6 +511,30 @@ class _LSQ:
             pos.fill_(-1)
             Uc, Zc = F.new_zeros(0, n), F.new_zeros(n, 0)
         return dx
+
+
+def _joined(primal: list):
+    """Per-variant bodies (`_LSQ.sparse_jacobian`'s primal) as one of them all, or None when
+    any is missing."""
+    if not primal or any(p is None for p in primal):
+        return None
+    if len(primal) == 1:
+        return primal[0]
+    return tuple(cat_variants([p[i] for p in primal]) for i in range(2))
+
+
+def _csr_rows(J: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Rows `rows` (f,) long of the sparse CSR J (M, n) as a dense (f, n) tensor (what
+    index_select of the COO J and to_dense give, in a third of the time)."""
+    crow, col, val = J.crow_indices(), J.col_indices(), J.values()
+    start = crow[rows]
+    count = crow[rows + 1] - start
+    which = torch.repeat_interleave(torch.arange(rows.numel(), device=J.device), count)
+    first = torch.repeat_interleave(count.cumsum(0) - count, count)
+    k = start[which] + torch.arange(which.numel(), device=J.device) - first
+    out = val.new_zeros(rows.numel(), J.shape[1])
+    out[which, col[k]] = val[k]
+    return out
 
 
 def _line_min(r: torch.Tensor, Jp: torch.Tensor, dx: torch.Tensor, p: torch.Tensor,
@@ -709,6 +746,10 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     # that Jacobian instead of forming a new one
     reuse = torch.zeros(B, dtype=torch.bool, device=x0.device)
     kept_J: list = [None] * B
+    # per variant, the body at its iterate from the trial that reached it (BodyPieces,
+    # Kinematics of one variant), for its next Jacobian (the kinematics and the dynamics
+    # there, 7 of a Jacobian's 50 ms on the level walk); None where there is none yet
+    at_x: list = [None] * B
     while bool(running.any()):
         idx = tuple(int(i) for i in running.nonzero().flatten())
         ii = torch.tensor(idx, device=x0.device)
@@ -723,7 +764,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             if fresh:
                 fi = torch.tensor(fresh, device=x0.device)
                 Fu_f, Js_f = lsq.sparse_jacobian(merit.sub(fresh), x[fi], lam_eff()[fi],
-                                                 st.rho[fi], clamp=not active_set)
+                                                 st.rho[fi], clamp=not active_set,
+                                                 primal=[at_x[b] for b in fresh])
                 for j, b in enumerate(fresh):
                     kept_J[b] = [_wide(Js_f[j]), None, Fu_f[j].to(LINEAR_ALGEBRA_DTYPE)]
             Fu = torch.stack([kept_J[b][2] for b in idx])
@@ -781,12 +823,12 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 if s.lm_reuse > 0:
                     # the unclamped rows too, for a chord step from this point; clamped
                     # as `residual` clamps them (an unclamped row times 0 or 1)
-                    Fut, rt = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii],
-                                           clamp=not active_set, raw=True)
+                    Fut, rt, body_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii],
+                                                clamp=not active_set)
                     Fut = Fut.to(LINEAR_ALGEBRA_DTYPE)
                     Ft = Fut * (always | (Fut > 0)) if active_set else Fut
                 else:
-                    Ft, rt = lsq.residual(sub, xt, lam_eff()[ii], st.rho[ii], raw=True)
+                    Ft, rt, body_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii])
                     Ft = Ft.to(LINEAR_ALGEBRA_DTYPE)
             evals[ii] += todo.long()
             ft = (Ft * Ft).sum(-1)
@@ -798,6 +840,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             f_new = torch.where(ok, ft, f_new)
             step_small |= ok & (dx.abs().max(-1).values < 1e-12)
             accepted |= ok
+            for j in ok.nonzero().flatten().tolist():
+                at_x[idx[j]] = tuple(take_variants(p, [j]) for p in body_t)
             # a chord step gets one trial at the damping it has: if it fails, the next
             # iteration forms a new Jacobian (the damping is the Jacobian's business)
             gave_up |= todo & chord & ~ok
@@ -839,6 +883,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             for b in idx:
                 if not bool(running[b]):
                     kept_J[b] = None        # a variant that stopped needs its Jacobian no more
+                    at_x[b] = None
         entry = st.log_entry(iters, evals)
         log.append(entry)
         if progress is not None:

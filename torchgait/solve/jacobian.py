@@ -150,7 +150,8 @@ def sample_tangents(problem, x: torch.Tensor, seeds: torch.Tensor):
 
 
 def compressed_jacobian(problem, x: torch.Tensor, seeds: torch.Tensor, outer,
-                        mode: str = "pointwise") -> tuple[torch.Tensor, torch.Tensor]:
+                        mode: str = "pointwise", primal: tuple | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """F = outer(problem.evaluate(x)) and its directional derivatives along the seeds.
 
     Args:
@@ -160,16 +161,19 @@ def compressed_jacobian(problem, x: torch.Tensor, seeds: torch.Tensor, outer,
         outer: Evaluation -> (B, M) tensor; pure (no data-dependent control flow on values
             that carry a tangent).
         mode: one of MODES (module docstring).
+        primal: (BodyPieces, Kinematics) of problem.evaluate(x) (its `body` and `kin`), when
+            the caller has them: "pointwise" then takes the body there instead of computing
+            it again (the other modes ignore it).
     Returns:
         F (B, M) and Jc (K, B, M), Jc[k, b] = dF_b/dx_b . seeds[k].
     """
     if mode not in MODES:
         raise ValueError(f"mode = {mode!r}: allowed {', '.join(map(repr, MODES))}")
     with fast_zero_tangents():
-        return _compressed_jacobian(problem, x, seeds, outer, mode)
+        return _compressed_jacobian(problem, x, seeds, outer, mode, primal)
 
 
-def _compressed_jacobian(problem, x, seeds, outer, mode):
+def _compressed_jacobian(problem, x, seeds, outer, mode, primal=None):
     jvp, vmap = torch.func.jvp, torch.func.vmap
     if mode == "direct":
         fun = lambda z: outer(problem.evaluate(z))  # noqa: E731
@@ -184,7 +188,7 @@ def _compressed_jacobian(problem, x, seeds, outer, mode):
         D = q.shape[-1]
         # (D, B, N, ...) per body quantity: its derivative by coordinate j at every sample,
         # for q, qd and qdd in turn (None where it is zero), in closed form
-        body0, by = problem.body_partials(q, qd, qdd)
+        body0, by = problem.body_partials(q, qd, qdd, primal)
         dq = dstate[:3]                                           # 3 x (K, B, N, D)
         K = seeds.shape[0]
 
