@@ -128,3 +128,25 @@ def test_a_stored_pattern_is_loaded_checked_and_found_again_when_wrong(skel, cac
     finally:
         gn._PATTERNS.clear()
         gn._COLORINGS.clear()
+
+
+def test_a_stored_colouring_is_used_only_where_it_is_valid(cache_in, monkeypatch):
+    """The colourings are stored too: a valid one is loaded as it is, one that gives two
+    columns sharing a row one colour (or of the wrong length) is found again."""
+    g = torch.Generator().manual_seed(0)
+    pat = torch.rand(50, 12, generator=g) < 0.2
+    found = []
+    real = gn.greedy_coloring
+    monkeypatch.setattr(gn, "greedy_coloring", lambda p: found.append(1) or real(p))
+    first = gn._coloring("k", pat)
+    assert torch.equal(first, real(pat)) and found == [1]
+    assert torch.equal(gn._coloring("k", pat), first) and found == [1]
+    other = torch.arange(12) % 3                # a valid colouring other than the greedy one
+    pat2 = torch.zeros(12, 12, dtype=torch.bool)
+    pat2[torch.arange(12), torch.arange(12)] = True
+    cache.save("lm_coloring", "d", other)
+    assert torch.equal(gn._coloring("d", pat2), other) and found == [1]
+    for bad in (torch.zeros(12, dtype=torch.long), torch.arange(5), torch.arange(12.0)):
+        cache.save("lm_coloring", "k", bad)
+        assert torch.equal(gn._coloring("k", pat), first)
+    assert len(found) == 4

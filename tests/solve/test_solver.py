@@ -664,6 +664,27 @@ def test_descent_settings_are_validated():
         SolverSettings(descent_restore_iter=0)
 
 
+def test_normal_equations_laid_out_by_the_patterns_order_are_the_same_bits(skel):
+    """weighted_normal with the pattern's column-major order (`_LSQ.t_order`, no sort of
+    J^T's entries) gives what it gives with the sort, bit for bit, for masks and for the
+    +1 / -1 weights of the active-set step's refresh."""
+    P = small_problem(skel, slopes=(0.1,))
+    x = initial_guess(P)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(1, dtype=torch.bool))
+    F, Js = lsq.sparse_jacobian(P, x, torch.zeros_like(r), torch.full((1,), 10.0,
+                                                                       dtype=x.dtype), False)
+    J, F = Js[0], F[0]
+    g = torch.Generator().manual_seed(4)
+    for share in (1.0, 0.5, 0.05, 0.0):
+        w = (torch.rand(F.shape, generator=g) < share).to(F.dtype)
+        w[torch.rand(F.shape, generator=g) < 0.3 * share] = -1.0
+        a = _LSQ.weighted_normal(J, w, F)
+        b = _LSQ.weighted_normal(J, w, F, lsq.t_order)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert int(a[0].count_nonzero()) == 0
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_csr_rows_are_the_dense_rows(dtype):
     """The active-set step's rows of a CSR matrix are the COO matrix's rows made dense, for

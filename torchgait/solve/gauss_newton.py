@@ -210,11 +210,31 @@ def _stored_pattern(key, problem, x: torch.Tensor, outer) -> torch.Tensor | None
             x.shape, generator=torch.Generator().manual_seed(_PATTERN_POINTS),
             dtype=x.dtype).to(x.device)
         try:
-            if not pattern_holds(problem, xp, outer, J, _PATTERN_POINTS):
+            if not pattern_holds(problem, xp, outer, J, _PATTERN_POINTS,
+                                 colors=_coloring((key, "all rows"), J)):
                 return None
         except (RuntimeError, IndexError):  # a pattern whose rows do not fit F
             return None
     return J
+
+
+def _coloring(key, pattern: torch.Tensor) -> torch.Tensor:
+    """greedy_coloring(pattern), from the on-disk cache where it holds one under key that is
+    a valid colouring of pattern (no two columns of a colour share a row), else found and
+    stored (the gait pattern's: 10 against 67 ms)."""
+    if STORE_PATTERNS:
+        stored = cache.load("lm_coloring", key)
+        if (isinstance(stored, torch.Tensor) and stored.dtype == torch.long
+                and tuple(stored.shape) == (pattern.shape[1],) and bool((stored >= 0).all())):
+            colors = stored.to(pattern.device)
+            r, c = pattern.nonzero(as_tuple=True)
+            pairs = r * (int(colors.max()) + 1) + colors[c]
+            if pairs.unique().numel() == r.numel():
+                return colors
+    colors = greedy_coloring(pattern)
+    if STORE_PATTERNS:
+        cache.save("lm_coloring", key, colors.cpu())
+    return colors
 
 
 class _LSQ:
@@ -326,10 +346,13 @@ class _LSQ:
                                               if sub.settings.cost_weights.get(t, 0)))
             if key not in _COLORINGS:
                 pat = self._pattern(sub, x, lam, rho)
-                _COLORINGS[key] = (pat, greedy_coloring(pat))
+                _COLORINGS[key] = (pat, _coloring(key, pat))
             self.pattern, self.colors = _COLORINGS[key]
             self.n_colors = int(self.colors.max()) + 1
             self.nz_rows, self.nz_cols = self.pattern.nonzero(as_tuple=True)
+            # the sparse Jacobians' entries (the pattern's, row-major) in column-major order:
+            # their transposes' layout, so the normal equations need no sort (`weighted_normal`)
+            self.t_order = torch.argsort(self.nz_cols * self.pattern.shape[0] + self.nz_rows)
         n = x.shape[1]
         seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
         seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
@@ -381,29 +404,39 @@ class _LSQ:
                    for b in range(x.shape[0])]
 
     @staticmethod
-    def masked_normal(Js, active, F):
-        """J_A^T J_A (n, n) and J_A^T F_A (n,) of the rows where active (M,) bool.
+    def masked_normal(Js, active, F, order=None):
+        """J_A^T J_A (n, n) and J_A^T F_A (n,) of the rows where active (M,) bool; order as
+        in `weighted_normal`.
 
         Formed sparse, one variant at a time: an order of magnitude faster than the dense
         product, and a variant's normal equations do not depend on its batch.
         """
-        return _LSQ.weighted_normal(Js, active.to(F.dtype), F)
+        return _LSQ.weighted_normal(Js, active.to(F.dtype), F, order)
 
     @staticmethod
-    def weighted_normal(Js, w, F):
+    def weighted_normal(Js, w, F, order=None):
         """Js (M, n) sparse COO (coalesced), w (M,), F (M,) -> sum_m w_m J_m^T J_m (n, n)
         dense and sum_m w_m F_m J_m^T (n,), over the rows m with w_m != 0. w is a 0/1 mask,
         or +1 / -1 to add and remove rows of a sum formed before (only the rows named are
-        touched, so a small change costs little)."""
-        rows = Js.indices()[0]
-        keep = w[rows] != 0
-        idx = Js.indices()[:, keep]
-        vals = Js.values()[keep]
-        Jd = torch.sparse_coo_tensor(idx, vals, Js.shape, check_invariants=False,
-                                     is_coalesced=True)
+        touched, so a small change costs little).
+
+        order: (nnz,) long, the permutation that puts Js's entries in column-major order
+        (`_LSQ.t_order`, for a Js laid out as the solver's pattern), or None: J^T is then
+        laid out by it instead of by a sort of its entries (coalesce), the same tensor
+        (level walk: 3 ms of a call's 20)."""
+        ij, v = Js.indices(), Js.values()
+        keep = w[ij[0]] != 0
+        idx = ij[:, keep]
+        vals = v[keep]
         Jw = torch.sparse_coo_tensor(idx, vals * w[idx[0]], Js.shape, check_invariants=False,
                                      is_coalesced=True)
-        Jt = Jd.t().coalesce()
+        if order is None:
+            Jt = torch.sparse_coo_tensor(idx, vals, Js.shape, check_invariants=False,
+                                         is_coalesced=True).t().coalesce()
+        else:
+            o = order[keep[order]]
+            Jt = torch.sparse_coo_tensor(ij[[1, 0]][:, o], v[o], (Js.shape[1], Js.shape[0]),
+                                         check_invariants=False, is_coalesced=True)
         # (CSR @ CSR of torch 2.13 on the CPU is up to 0.7 of this time, the same bits, but
         # leaks its result's memory, about 2.5 MB a call on the level walk's J: a B = 64
         # sweep's workers reached 11 GB each)
@@ -414,7 +447,7 @@ class _LSQ:
 
     @staticmethod
     def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256,
-                        Jcsr=None):
+                        Jcsr=None, order=None):
         """The minimiser of the damped piecewise-quadratic model
             m(dx) = 0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx,
         A(dx) = always-active rows and the inequality rows with F + J dx > 0, by semismooth
@@ -449,7 +482,8 @@ class _LSQ:
         equations, as `weighted_normal` adds and removes rows).
 
         Js: (M, n) sparse COO J of the unclamped rows (Jcsr: the same as CSR, for the
-        products J dx; converted here when not given); F: (M,) unclamped rows; always:
+        products J dx; converted here when not given; order: its entries' column-major
+        order, `weighted_normal`); F: (M,) unclamped rows; always:
         (M,) bool; JtJ (n, n), g (n,): the normal equations of the rows active at dx = 0;
         damp: (n,). max_sweeps 1: the plain Gauss-Newton step of the rows active at 0.
         Returns dx (n,); zeros when the matrix is not positive definite.
@@ -501,7 +535,8 @@ class _LSQ:
                     step = newton
                     continue
             # many rows changed (or the small system failed): a fresh factorisation
-            dJtJ, dg = _LSQ.weighted_normal(Js, piece.to(F.dtype) - base.to(F.dtype), F)
+            dJtJ, dg = _LSQ.weighted_normal(Js, piece.to(F.dtype) - base.to(F.dtype), F,
+                                            order)
             JtJ, g, base = JtJ + dJtJ, g + dg, piece
             L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
             if int(info) != 0:
@@ -664,7 +699,7 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
         always = lsq.always_active(Fu.shape[1])
         steps = []
         for b in range(B):
-            JtJ, g = lsq.masked_normal(Js[b], always, Ft[b])
+            JtJ, g = lsq.masked_normal(Js[b], always, Ft[b], lsq.t_order)
             D = damping_scale(JtJ.diagonal()[None], torch.zeros(1, dtype=JtJ.dtype,
                                                                 device=x.device),
                               "geometric")[0]
@@ -774,7 +809,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                       else torch.ones(Fu.shape[1], dtype=torch.bool, device=x0.device))
             act = always | (Fu > 0)
             F = Fu * act
-            normal = [lsq.masked_normal(J, a, f) for J, a, f in zip(Js, act, Fu, strict=True)]
+            normal = [lsq.masked_normal(J, a, f, lsq.t_order)
+                      for J, a, f in zip(Js, act, Fu, strict=True)]
             JtJ = torch.stack([a for a, _ in normal])
             g = torch.stack([b for _, b in normal])
             g = g[..., None]
@@ -801,7 +837,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 break
             # one sweep of the active-set iteration is the plain Gauss-Newton step
             steps = [lsq.active_set_step(Js[b], Fu[b], always, JtJ[b], g[b, :, 0], m[b] * D[b],
-                                         sweeps, Jcsr=Jcsr[b]) if bool(todo[b])
+                                         sweeps, Jcsr=Jcsr[b], order=lsq.t_order)
+                     if bool(todo[b])
                      else torch.zeros_like(g[b, :, 0]) for b in range(len(idx))]
             dx = torch.stack(steps)
             if s.lm_geodesic > 0:
