@@ -283,6 +283,7 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
          f"Python {info['python']}; numpy {info['numpy']}; scipy {info['scipy']}; "
          f"cyipopt {info['cyipopt']}; Ipopt {info['ipopt']}.", "",
          f"Command: `{info['command']}` ({info['total_s'] / 60:.1f} min in all).", "",
+         _cache_line(info.get("pattern_cache")), "",
          f"torchgait: `{info['solver']}`, budget per variant and phase "
          f"max_evals = {info['max_evals']}, max_iter = {info['max_iter']} "
          "(each phase the settings run gets it). Times are wall seconds "
@@ -364,6 +365,30 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
     if out.name == "BENCHMARKS.md" and notes.exists():  # hand-written: install, profile
         L += ["", notes.read_text().rstrip()]
     out.write_text("\n".join(L) + "\n")
+
+
+def _pattern_cache_state() -> dict:
+    """Where the on-disk cache of the LM's sparsity patterns is and how many it held at the
+    start (torchgait/cache.py): a run that found them stored did not pay for finding them."""
+    from torchgait import cache
+
+    d = cache.cache_dir()
+    if d is None:
+        return dict(dir=None, patterns_at_start=0)
+    return dict(dir=str(d), patterns_at_start=len(list((d / "lm_pattern").glob("*.pt"))))
+
+
+def _cache_line(state: dict | None) -> str:
+    if not state:
+        return ""
+    if state["dir"] is None:
+        return ("Sparsity-pattern cache: off (TORCHGAIT_CACHE_DIR); each process found its "
+                "patterns.")
+    n = state["patterns_at_start"]
+    return (f"Sparsity-pattern cache: `{state['dir']}`, {n} stored pattern(s) at the start"
+            + (" (a process that found its structure's there checked it at one point "
+               "instead of finding it, about 1 s less on the paper's walk)." if n else
+               " (the first process of each structure found it)."))
 
 
 def _versions() -> dict:
@@ -456,6 +481,7 @@ def main(argv=None) -> int:
         print("--device cuda: no CUDA device here (torch.cuda.is_available() is False)")
         return 2
     t_all = time.perf_counter()
+    pattern_cache = _pattern_cache_state()
 
     def variants(problem, B):
         if args.tiny:
@@ -523,7 +549,8 @@ def main(argv=None) -> int:
                        f"kinematic_phase={base.solver.kinematic_phase}",
                 peer_variants=len(pvs), peer_B=peer_B, peer_max_iter=args.peer_max_iter,
                 peer_max_time=args.peer_max_time, total_s=time.perf_counter() - t_all,
-                defaults=dict(vars(SolverSettings())), **_versions(),
+                defaults=dict(vars(SolverSettings())), pattern_cache=pattern_cache,
+                **_versions(),
                 notes=["No GPU was available to this run: `--device cuda` was not measured."]
                 if device.type == "cpu" else [])
     raw.write_text(json.dumps(dict(complete=True, info=info, rows=rows, peers=peers,

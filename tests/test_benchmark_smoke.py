@@ -1,6 +1,7 @@
 """Smoke test of scripts/benchmark.py on a tiny problem (no timing is asserted)."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -36,6 +37,9 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     assert "ratio torchgait/slsqp" in text
     assert "| conv. | cost | peak MiB |" in text and "| cost (median) |" in text
     assert data["info"]["threads"] == 1
+    # the tests' own pattern cache (tests/conftest.py), named in the report
+    assert data["info"]["pattern_cache"]["dir"] == os.environ["TORCHGAIT_CACHE_DIR"]
+    assert "Sparsity-pattern cache: `" in text
     # a peer that refused every variant has no time to compare with
     for r in data["peers"]["slsqp"]["runs"]:
         r["message"] = "not run: too many equalities"
