@@ -150,3 +150,19 @@ def test_a_stored_colouring_is_used_only_where_it_is_valid(cache_in, monkeypatch
         cache.save("lm_coloring", "k", bad)
         assert torch.equal(gn._coloring("k", pat), first)
     assert len(found) == 4
+
+
+def test_the_structure_key_follows_the_models_topology(skel):
+    """The pattern's key (in memory and on disk) changes with the model's topology or its
+    joint axes, not with the body's size."""
+    import dataclasses
+
+    from torchgait.model.anthropometry import Anthropometry, scale_skeleton
+
+    key = gn._structure_key(small_problem(skel))
+    scaled = scale_skeleton(skel, [Anthropometry(stature=1.55)])
+    assert gn._structure_key(small_problem(scaled)) == key
+    moved = dataclasses.replace(skel, point_frame=skel.point_frame.roll(1))
+    assert gn._structure_key(small_problem(moved)) != key
+    turned = dataclasses.replace(skel, dof_axis=skel.dof_axis.roll(1, dims=1))
+    assert gn._structure_key(small_problem(turned)) != key
