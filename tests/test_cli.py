@@ -152,3 +152,26 @@ def test_progress_shows_a_feasible_violation_below_one():
     assert _progress_worst({"worst_violation": 0.9985}) == "0.999x tol"
     assert _progress_worst({"worst_violation": 1.0004}) == "1x tol"
     assert _progress_worst({"worst_violation": 9238.1}) == "9.24e+03x tol"
+
+
+def test_cache_command_lists_and_clears_only_its_entries(tmp_path, capsys, monkeypatch):
+    from torchgait import cache
+
+    monkeypatch.setenv(cache.ENV, str(tmp_path / "c"))
+    code, out, _ = run(capsys, "cache")
+    assert code == 0 and "not created yet" in out and "0 entries" in out
+    cache.save("lm_pattern", "a", [1])
+    cache.save("lm_coloring", "b", [2])
+    cache.save("lm_coloring", "c", [3])
+    foreign = tmp_path / "c" / "notes.txt"
+    foreign.write_text("someone else's file")
+    code, out, _ = run(capsys, "cache")
+    assert code == 0 and str(tmp_path / "c") in out
+    assert "3 entries" in out and "lm_coloring 2, lm_pattern 1" in out
+    code, out, _ = run(capsys, "cache", "--clear")
+    assert code == 0 and "deleted 3 cache entries" in out
+    assert cache.entries() == [] and foreign.read_text() == "someone else's file"
+    assert not (tmp_path / "c" / "lm_pattern").exists()
+    monkeypatch.setenv(cache.ENV, "off")
+    code, out, _ = run(capsys, "cache")
+    assert code == 0 and "off" in out

@@ -100,4 +100,30 @@ def save(kind: str, key, value) -> Path | None:
     return path
 
 
-__all__ = ["ENV", "cache_dir", "entry_path", "load", "save", "source_fingerprint"]
+def entries() -> list[Path]:
+    """The entry files in the cache (every kind), sorted; empty when it is off or absent."""
+    d = cache_dir()
+    if d is None or not d.is_dir():
+        return []
+    return sorted(p for p in d.glob("*/*.pt") if p.is_file())
+
+
+def clear() -> int:
+    """Delete every entry file (and the kinds' folders they leave empty); the files of other
+    programs in a shared directory are not touched. Returns how many entries were deleted."""
+    gone = 0
+    for p in entries():
+        try:
+            p.unlink()
+            gone += 1
+        except FileNotFoundError:   # another process deleted it first
+            pass
+        try:
+            p.parent.rmdir()        # only when empty
+        except OSError:
+            pass
+    return gone
+
+
+__all__ = ["ENV", "cache_dir", "clear", "entries", "entry_path", "load", "save",
+           "source_fingerprint"]

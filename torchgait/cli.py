@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import os
 import sys
+from collections import Counter
 from pathlib import Path
 
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USAGE = 0, 1, 2
@@ -401,6 +403,28 @@ def cmd_export_usd(args) -> int:
     return EXIT_OK
 
 
+def cmd_cache(args) -> int:
+    from . import cache
+
+    d = cache.cache_dir()
+    if d is None:
+        print(f"the on-disk cache is off ({cache.ENV}={os.environ.get(cache.ENV)!r})")
+        return EXIT_OK
+    if args.clear:
+        n = cache.clear()
+        print(f"deleted {n} cache entr{'y' if n == 1 else 'ies'} in {d}")
+        return EXIT_OK
+    files = cache.entries()
+    kinds = Counter(p.parent.name for p in files)
+    size = sum(p.stat().st_size for p in files)
+    print(f"cache directory: {d}" + ("" if d.is_dir() else " (not created yet)"))
+    print(f"{len(files)} entries, {size / 2**20:.1f} MiB"
+          + (": " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())) if kinds else ""))
+    print(f"({cache.ENV}=DIR moves it, {cache.ENV}=off turns it off; "
+          "`torchgait cache --clear` empties it)")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="torchgait", description=(
         "Predict 3D human walking by optimization (ZMP-balanced gait of a 31-DOF human, "
@@ -460,6 +484,13 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("model", nargs="?", help="model YAML [the paper's kim2008 model]")
     m.add_argument("--png", help="also draw the neutral posture (front and side) to this PNG")
     m.set_defaults(func=cmd_model)
+    c = sub.add_parser("cache", help="where the on-disk cache of sparsity patterns is, and "
+                       "what it holds", description="The sparsity patterns and colourings a "
+                       "solve finds once per problem structure are kept on disk, so that a "
+                       "new process checks them instead of finding them again. Deleting them "
+                       "is always safe.")
+    c.add_argument("--clear", action="store_true", help="delete the cache's entries")
+    c.set_defaults(func=cmd_cache)
     return p
 
 
