@@ -50,6 +50,8 @@ __all__ = [
 # transcription of Eq. 14 in the design brief checks out against Cox-de Boor term by term
 # (N_{i-3,3} and N_{i-2,3} expanded on [t_{i-1}, t_i]); no sign was changed.
 _TERM_BASIS = (0, 1, 1, 1, 2, 2, 2, 3)
+# the terms of each basis function, in order
+_BASIS_GROUPS = tuple(tuple(i for i, j in enumerate(_TERM_BASIS) if j == k) for k in range(4))
 _TERM_SIGN = (-1.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0)
 _TERM_ROOTS = (
     (3, 3, 3),  # M0: (t_i - t)^3
@@ -172,9 +174,10 @@ def _basis_terms(knots, segment, t, dknots=None, dt=None):
 
 
 def _sum_terms(terms: torch.Tensor) -> torch.Tensor:
-    """(..., 8) terms -> (..., 4) basis functions (`_TERM_BASIS`), elementwise."""
-    return torch.stack([terms[..., 0], terms[..., 1] + terms[..., 2] + terms[..., 3],
-                        terms[..., 4] + terms[..., 5] + terms[..., 6], terms[..., 7]], -1)
+    """(..., 8) terms -> (..., 4) basis functions (`_TERM_BASIS`), elementwise, each the
+    left-to-right sum of its terms."""
+    return torch.stack([sum((terms[..., i] for i in group[1:]), terms[..., group[0]])
+                        for group in _BASIS_GROUPS], -1)
 
 
 def _prepare_segment(segment: torch.Tensor, batch: int, t: torch.Tensor, n_seg: int):

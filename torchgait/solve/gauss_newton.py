@@ -146,6 +146,13 @@ def pattern_holds(problem, x: torch.Tensor, outer, pattern: torch.Tensor, seed: 
     return bool(((Jv - JPv).abs() <= 0.1 * bound).all())
 
 
+def _pattern_point(x: torch.Tensor, seed: int) -> torch.Tensor:
+    """x (1, n) plus _PATTERN_NOISE Gaussian noise seeded by seed: a point the pattern is
+    found or checked at."""
+    return x + _PATTERN_NOISE * torch.randn(
+        x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype).to(x.device)
+
+
 def significant_pattern(problem, x: torch.Tensor, outer,
                         points: int = _PATTERN_POINTS) -> torch.Tensor:
     """(M, n) bool: the entries of the Jacobian of outer(problem.evaluate(.)) that are
@@ -163,8 +170,7 @@ def significant_pattern(problem, x: torch.Tensor, outer,
     eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
     J, colors, typical = torch.zeros(0), None, None
     for seed in range(points):
-        xp = x + _PATTERN_NOISE * torch.randn(
-            x.shape, generator=torch.Generator().manual_seed(seed), dtype=x.dtype).to(x.device)
+        xp = _pattern_point(x, seed)
         if J.numel() and x.dtype == torch.float64:
             colors = greedy_coloring(J) if colors is None else colors
             if pattern_holds(problem, xp, outer, J, seed, colors=colors, typical=typical):
@@ -212,9 +218,7 @@ def _stored_pattern(key, problem, x: torch.Tensor, outer) -> torch.Tensor | None
     if shape[1] != x.shape[1] or not bool(J.any()):
         return None
     if x.dtype == torch.float64:
-        xp = x + _PATTERN_NOISE * torch.randn(
-            x.shape, generator=torch.Generator().manual_seed(_PATTERN_POINTS),
-            dtype=x.dtype).to(x.device)
+        xp = _pattern_point(x, _PATTERN_POINTS)
         try:
             if not pattern_holds(problem, xp, outer, J, _PATTERN_POINTS,
                                  colors=_coloring((key, "all rows"), J)):
