@@ -1,5 +1,6 @@
 """config -> problem -> Solution, and warm starts from a results.npz."""
 
+import pytest
 import torch
 
 from torchgait.api import build_problem, warm_start_x
@@ -315,3 +316,90 @@ def test_workers_are_refused_on_a_gpu():
     with pytest.raises(ConfigError, match=r"run.workers = 0"):
         with_overrides(cfg, workers=0)
     assert with_overrides(cfg, workers=3).run.workers == 3
+
+
+# ------------------------------------------------------------------ continuation
+CHAINED = {**TINY, "solver": {"continuation": "slope", "descent_cycles": 2}}
+
+
+def test_continuation_chains_follow_the_axis_and_group_by_the_others():
+    from torchgait.api import continuation_chains
+
+    variants = expand_variants(config_from_dict(CHAINED))
+    # (slope, stature): (0, 1.6), (0, 1.9), (0.2, 1.6), (0.2, 1.9), the last axis fastest
+    assert continuation_chains(variants, "slope") == [[0, 2], [1, 3]]
+    assert continuation_chains(variants, "stature") == [[0, 1], [2, 3]]
+    with pytest.raises(ValueError, match="'friction': variant 'run__slope0_stature1.6' has no"):
+        continuation_chains(variants, "friction")
+
+
+def test_transfer_keeps_the_motion_and_rescales_the_variables():
+    """transfer_x: the same control points [rad, m] and durations, in the target's lever-
+    scaled variables (a taller body has longer levers): x itself where source = target."""
+    from torchgait.api import transfer_x
+
+    variants = expand_variants(config_from_dict(TINY))
+    P = build_problem(variants)
+    x = initial_guess(P)
+    short, tall = P.select([0]), P.select([1])
+    assert not torch.equal(short.lever, tall.lever)
+    y = transfer_x(short, x[:1], tall)
+    assert torch.allclose(tall.control_points(y), short.control_points(x[:1]), rtol=1e-13,
+                          atol=1e-15)
+    for a, b in zip(tall.unpack(y)[1:], short.unpack(x[:1])[1:], strict=True):
+        assert torch.allclose(a, b, rtol=1e-12)
+    assert torch.allclose(transfer_x(short, x[:1], short), x[:1], rtol=1e-12, atol=1e-14)
+    with pytest.raises(ValueError, match=r"source's \(D, n_ctrl, G\)"):
+        transfer_x(build_problem(expand_variants(config_from_dict(
+            {**TINY, "discretization": {"segments_per_stage": 3}}))).select([0]), x[:1], tall)
+
+
+def test_a_chain_starts_each_variant_from_its_predecessors_solution():
+    """solve_chains, in this process and on two workers: each chain's first variant from
+    the guess, the next from its predecessor's solution; each variant ends as it does when
+    solved alone from that start; the workers give the same bits; summary.json says where
+    each variant started."""
+    from torchgait.api import solve_variants, transfer_x
+
+    variants = expand_variants(config_from_dict(CHAINED))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        seen = []
+        sol = solve_variants(variants, workers=1, on_chunk=lambda idx, s: seen.append(idx))
+        assert seen == [[0, 1], [2, 3]]          # the chains' first variants, then the next
+        P, R = sol.problem, sol.result
+        assert R.status[:2] == ["converged", "converged"], R.status
+        guess = initial_guess(P)
+        assert torch.equal(sol.x0[:2], guess[:2])
+        for a, b in ((0, 2), (1, 3)):
+            start = transfer_x(P.select([a]), R.x[a:a + 1], P.select([b]))
+            assert torch.equal(sol.x0[b:b + 1], start)
+            alone = solve_variants([variants[b]], x0=start, workers=1)
+            assert torch.equal(alone.result.x[0], R.x[b])
+            assert int(alone.result.iterations[0]) == int(R.iterations[b])
+            assert sol.summary(b)["started_from"] == variants[a].name
+        assert sol.summary(0)["started_from"] == "initial guess"
+    finally:
+        torch.set_num_threads(threads)
+    from torchgait.api import solve_chains
+
+    par = solve_chains(variants, [[0, 2], [1, 3]], workers=2)
+    assert torch.equal(par.result.x, R.x) and par.result.status == R.status
+    assert torch.equal(par.x0, sol.x0) and par.extra == sol.extra
+
+
+def test_a_chain_link_whose_predecessor_failed_starts_from_the_guess():
+    from dataclasses import replace
+
+    from torchgait.api import solve_chains, solver_settings
+
+    variants = expand_variants(config_from_dict(CHAINED))
+    s = replace(solver_settings(variants[0].config), max_iter=2)
+    sol = solve_chains(variants, [[0, 2], [1, 3]], settings=s, workers=1)
+    assert "converged" not in sol.result.status
+    assert torch.equal(sol.x0, initial_guess(sol.problem))
+    assert {b: e["started_from"] for b, e in sol.extra.items()} == dict.fromkeys(
+        range(4), "initial guess")
+    with pytest.raises(ValueError, match="every variant's index once"):
+        solve_chains(variants, [[0, 2], [1]], workers=1)

@@ -74,14 +74,15 @@ def test_model_bad_file(tmp_path, capsys):
     assert code == EXIT_USAGE and "segments" in err
 
 
-def _tiny_config(tmp_path, output: str, sweep: str):
+def _tiny_config(tmp_path, output: str, sweep: str,
+                 solver: str = "{max_evals: 6, max_inner: 3, max_iter: 6}"):
     """A one-step walk on a coarse spline with a few solver iterations, as tiny.yaml."""
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(
         "name: tiny\n"
         "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
         "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
-        "solver: {max_evals: 6, max_inner: 3, max_iter: 6}\n"
+        f"solver: {solver}\n"
         f"output: {output}\n"
         f"sweep: {sweep}\n")
     return cfg
@@ -146,6 +147,23 @@ def test_solve_on_worker_processes_writes_every_variant_as_one_process(tmp_path,
         assert np.array_equal(qa, np.load(tmp_path / "par" / n / "results.npz")["q"])
     code, _, err = run(capsys, "solve", str(cfg), "--workers", "0", "--out", str(tmp_path / "x"))
     assert code == EXIT_USAGE and "run.workers = 0" in err
+
+
+def test_solve_with_continuation_writes_every_variant_and_where_it_started(tmp_path, capsys):
+    """solver.continuation: the sweep in one batch of chains, whatever run.batch_size; each
+    variant written with `started_from` (the guess here: no variant converges in 6
+    iterations, and a chain's next variant starts from a converged one only)."""
+    cfg = _tiny_config(tmp_path, "{gif: false, plots: false, usd: none}",
+                       "{slope: [0.0, 0.1], stature: [1.6, 1.9]}",
+                       "{max_evals: 6, max_inner: 3, max_iter: 6, continuation: slope}")
+    code, _, err = run(capsys, "solve", str(cfg), "--out", str(tmp_path / "c"),
+                       "--batch-size", "1")
+    assert code == 1 and "chains along slope" in err
+    dirs = sorted(p for p in (tmp_path / "c").iterdir() if p.is_dir())
+    assert len(dirs) == 4
+    for d in dirs:
+        s = json.loads((d / "summary.json").read_text())
+        assert s["status"] != "converged" and s["started_from"] == "initial guess"
 
 
 def test_progress_shows_a_feasible_violation_below_one():

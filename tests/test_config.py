@@ -106,7 +106,8 @@ def test_defaults_as_documented():
     assert s.cost_scale == 1e-3
     assert (s.method, s.inner, s.kinematic_phase, s.feasibility_phase, s.rho_init, s.rho_growth,
             s.rho_max, s.max_outer, s.max_inner, s.max_iter, s.max_evals, s.history,
-            s.warm_start) == ("al", "lm", False, True, 10.0, 4.0, 1e9, 30, 20, 300, 600, 30, None)
+            s.warm_start, s.continuation) == ("al", "lm", False, True, 10.0, 4.0, 1e9, 30, 20,
+                                              300, 600, 30, None, None)
     o = cfg.output
     assert (o.rate_hz, o.usd, o.plots, o.gif) == (100.0, "usda", True, True)
     assert (cfg.run.dtype, cfg.run.device, cfg.run.batch_size) == ("float64", "cpu", 64)
@@ -207,6 +208,16 @@ BAD = {
                             str(CONFIGS / "models" / "nope.yaml")]),
     "missing warm start": ({"solver": {"warm_start": "runs/old/results.npz"}},
                            ["solver.warm_start = 'runs/old/results.npz'", "no such file"]),
+    "continuation without sweep": ({"solver": {"continuation": "slope"}},
+                                   ["solver.continuation = 'slope'", "needs a sweep"]),
+    "continuation unknown axis": ({"solver": {"continuation": "stature"},
+                                   "sweep": {"slope": [0.0, 0.1]}},
+                                  ["solver.continuation = 'stature'",
+                                   "one of the sweep's axes as written (slope) or null"]),
+    "continuation one value": ({"solver": {"continuation": "slope"}, "sweep": {"slope": [0.1]}},
+                               ["solver.continuation = 'slope'", "sweep.slope has one value"]),
+    "continuation not a string": ({"solver": {"continuation": 3}},
+                                  ["solver.continuation = 3", "non-empty string or null"]),
     "non-mapping top level": ([1, 2], ["top level = [1, 2]", "must be a mapping"]),
     "non-string key": ({3: 1}, ["[3] = 1", "keys must be strings"]),
     "sweep unknown axis": ({"sweep": {"slop": [0.1]}},

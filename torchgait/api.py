@@ -99,9 +99,45 @@ def warm_start_x(problem: GaitProblem, path) -> torch.Tensor:
     B = problem.B
     stage = gaps[2:-2].reshape(problem.G, k).sum(-1)[None].expand(B, -1)
     outer = torch.cat([gaps[:2], gaps[-2:]])[None].expand(B, -1)
+    return _pack_within_bounds(problem, ctrl.expand(B, -1, -1), stage, outer)
+
+
+def _pack_within_bounds(problem: GaitProblem, ctrl: torch.Tensor, stage: torch.Tensor,
+                        outer: torch.Tensor) -> torch.Tensor:
+    """problem.pack of (B, D, n_ctrl), (B, G), (B, 4) with the durations lifted just above
+    problem's bounds where they are not (another variant's d_min may be lower)."""
+    k = problem.settings.segments_per_stage
     stage = torch.maximum(stage, problem.d_min[:, None] * (1 + 1e-9))
     outer = torch.maximum(outer, problem.d_min[:, None] / k * (1 + 1e-9))
-    return problem.pack(ctrl.expand(B, -1, -1), stage, outer)
+    return problem.pack(ctrl, stage, outer)
+
+
+def transfer_x(source: GaitProblem, x: torch.Tensor, target: GaitProblem) -> torch.Tensor:
+    """Design vectors of `source`'s variants (x (B, n)) as starting points of `target`'s B
+    variants (same stage sequence and discretisation): the same control points [rad, m] and
+    durations [s], packed with target's variable scaling (a variant's lever arms follow its
+    body) and within its duration bounds."""
+    if (source.D, source.n_ctrl, source.G) != (target.D, target.n_ctrl, target.G):
+        raise ValueError(f"transfer_x: source's (D, n_ctrl, G) = "
+                         f"{(source.D, source.n_ctrl, source.G)} differ from target's "
+                         f"{(target.D, target.n_ctrl, target.G)}")
+    ctrl, stage, outer = source.unpack(x)
+    dev, dt = target.skel.device, target.skel.dtype
+    return _pack_within_bounds(target, ctrl.to(dev, dt), stage.to(dev, dt), outer.to(dev, dt))
+
+
+def continuation_chains(variants: list[Variant], axis: str) -> list[list[int]]:
+    """The variants' indices as chains along the sweep axis `axis` (as the sweep writes it):
+    the variants that agree on every other axis, in the order of axis's values (the order
+    `expand_variants` gives, which is the order written). Every variant is in one chain."""
+    chains: dict = {}
+    for b, v in enumerate(variants):
+        if axis not in v.params:
+            raise ValueError(f"solver.continuation = {axis!r}: variant {v.name!r} has no such "
+                             f"sweep axis (its axes: {', '.join(v.params) or 'none'})")
+        rest = tuple((a, repr(val)) for a, val in v.params.items() if a != axis)
+        chains.setdefault(rest, []).append(b)
+    return list(chains.values())
 
 
 @dataclass
@@ -167,10 +203,16 @@ def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress
     settings: the solver's settings (None: the config's `solver:` section). workers: CPU
     processes that solve the batch's variants side by side (None: the config's
     `run.workers`; see `solve_in_processes`, which takes on_chunk too); 1 solves the batch
-    in this process, reporting each iteration to progress(event).
+    in this process, reporting each iteration to progress(event). With the config's
+    `solver.continuation` set and no x0, the variants are solved as chains along that axis
+    (`solve_chains`).
     """
     base = variants[0].config
     workers = base.run.workers if workers is None else workers
+    if base.solver.continuation is not None and x0 is None and len(variants) > 1:
+        return solve_chains(variants, continuation_chains(variants, base.solver.continuation),
+                            device=device, dtype=dtype, progress=progress, settings=settings,
+                            workers=workers, on_chunk=on_chunk)
     if workers > 1 and len(variants) > 1:
         return solve_in_processes(variants, workers, device=device, dtype=dtype, x0=x0,
                                   settings=settings, on_chunk=on_chunk)
@@ -183,6 +225,86 @@ def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress
             x0 = warm_start_x(P, ws)
     res = solve_phases(P, x0, settings or solver_settings(base), progress=progress)
     return Solution(P, res, list(variants), x0, time.perf_counter() - t0)
+
+
+def _starts(P: GaitProblem, base: RunConfig) -> torch.Tensor:
+    """The guess (or solver.warm_start) of P's variants, (B, n)."""
+    if base.solver.warm_start is not None:
+        return warm_start_x(P, base.solver.warm_start)
+    return initial_guess(P)
+
+
+def _origin(base: RunConfig) -> str:
+    return "solver.warm_start" if base.solver.warm_start is not None else "initial guess"
+
+
+def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=None, dtype=None,
+                 progress=None, settings: SolverSettings | None = None,
+                 workers: int | None = None, on_chunk=None) -> Solution:
+    """The variants solved along chains (`continuation_chains`): each chain's first variant
+    starts from the guess (or solver.warm_start), each later one from the solution of the
+    last variant before it in its chain that converged (`transfer_x`), or from the guess
+    where none did.
+
+    A sweep's neighbours are near each other's solutions, and a solved neighbour is a
+    better start than the guess: on the benchmark's 8 x 8 slope x stature grid a chain of
+    eight slopes (0 .. 0.15, stature 1.76 m) took 478 iterations against 1047 from the
+    guess, and ended at lower costs on six of the eight (docs/benchmark_notes.md). It also
+    keeps the variants of a chain in one family of motions, where solves from the guess
+    land in different local minima from one variant to the next.
+
+    With workers > 1 (and more than one chain), `solve_in_processes` solves the variants one
+    at a time in its worker processes, each variant as soon as its predecessor has ended;
+    otherwise this process solves the chains' k-th variants as one batch, for k = 1, 2, ...
+    The returned Solution holds every variant in the order given (its wall_time the
+    whole run's); its `extra` names, per variant, what it started from (summary.json's
+    `started_from`). on_chunk(indices, Solution) is called as variants end, as in
+    `solve_in_processes`; progress(event) gets the in-process batches' iterations, the
+    event's phase prefixed with "link k/K".
+    """
+    base = _check_same_structure(variants)
+    workers = base.run.workers if workers is None else workers
+    if sorted(b for c in chains for b in c) != list(range(len(variants))):
+        raise ValueError("solve_chains: the chains must hold every variant's index once")
+    if workers > 1 and len(chains) > 1:
+        return solve_in_processes(variants, workers, device=device, dtype=dtype,
+                                  settings=settings, on_chunk=on_chunk, chains=chains)
+    t0 = time.perf_counter()
+    P = build_problem(variants, device=device, dtype=dtype)
+    settings = settings or solver_settings(base)
+    last: list = [None] * len(chains)       # per chain: (index, x (1, n)) last converged
+    parts, extra = [], {}
+    K = max(len(c) for c in chains)
+    for k in range(K):
+        live = [ci for ci, c in enumerate(chains) if k < len(c)]
+        idx = [chains[ci][k] for ci in live]
+        sub = P.select(idx)
+        x0 = _starts(sub, base)
+        for j, ci in enumerate(live):
+            if last[ci] is None:
+                extra[idx[j]] = {"started_from": _origin(base)}
+                continue
+            a, xa = last[ci]
+            x0[j] = transfer_x(P.select([a]), xa, P.select([idx[j]]))[0]
+            extra[idx[j]] = {"started_from": variants[a].name}
+        step = None if progress is None else (
+            lambda e, k=k: progress({**e, "phase": f"link {k + 1}/{K} {e.get('phase', '')}"
+                                     .rstrip()}))
+        sol = solve_variants([variants[b] for b in idx], device=device, dtype=dtype,
+                             progress=step, x0=x0, settings=settings, workers=1)
+        sol.extra = {j: extra[b] for j, b in enumerate(idx)}
+        parts.append((idx, sol.x0, sol.result))
+        if on_chunk is not None:
+            on_chunk(idx, sol)
+        for j, ci in enumerate(live):
+            if sol.result.status[j] == "converged":
+                last[ci] = (idx[j], sol.result.x[j:j + 1])
+    res = _cat_results(parts, P.B)
+    res.wall_time = time.perf_counter() - t0
+    x0 = torch.empty_like(res.x)
+    for idx, x, _ in parts:
+        x0[idx] = x.to(x0)
+    return Solution(P, res, list(variants), x0, res.wall_time, extra)
 
 
 # ------------------------------------------------------------------ worker processes
@@ -224,7 +346,8 @@ def _cat_results(parts: list, B: int):
 
 def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dtype=None,
                        x0: torch.Tensor | None = None, settings: SolverSettings | None = None,
-                       threads: int | None = None, on_chunk=None) -> Solution:
+                       threads: int | None = None, on_chunk=None,
+                       chains: list[list[int]] | None = None) -> Solution:
     """The batch's variants solved by `workers` CPU processes side by side.
 
     The batch is cut into contiguous chunks (`_chunks`); each worker solves one chunk after
@@ -242,6 +365,11 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     variants only), so a caller can keep them before the rest end. The returned Solution's
     wall_time is the whole batch's; its result's log holds the chunks' iteration logs one
     after another. An error in a worker is raised here, after the workers are stopped.
+
+    chains (`solve_chains`, which documents them; x0 is then not given): the workers solve
+    one variant at a time instead of chunks, each chain's first variant at the start and
+    each later one as soon as its predecessor has ended, from that predecessor's solution
+    (the last converged one of its chain, or the guess).
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -263,8 +391,15 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     P = build_problem(variants, device=device, dtype=dtype)
     # the guess (x0 None) is made in the workers, on their thread count, as it would be in
     # one process of that many threads
-    chunks = _chunks(P.B, workers)
+    if chains is not None and x0 is not None:
+        raise ValueError("solve_in_processes: chains start from their predecessors' "
+                         "solutions, not from a given x0")
+    base = variants[0].config
+    chunks = _chunks(P.B, workers) if chains is None else [[c[0]] for c in chains]
     workers = min(workers, len(chunks))
+    nxt = {} if chains is None else {a: b for c in chains for a, b in zip(c, c[1:])}
+    last = {}           # chains: variant -> (index, x (1, n)) its chain's last converged
+    extra = {c[0]: {"started_from": _origin(base)} for c in chains or []}
     threads = threads or max(1, torch.get_num_threads() // workers)
     parts = []
     # a ProcessPoolExecutor, not a multiprocessing.Pool: a worker that dies (killed by the
@@ -274,11 +409,16 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
                                initializer=_worker_init, initargs=(threads,))
     finished = False
     try:
-        pending = {pool.submit(_solve_chunk, [variants[b] for b in idx], str(device),
-                               P.skel.dtype, None if x0 is None else x0[idx].cpu(),
-                               settings): idx for idx in chunks}
-        for fut in as_completed(pending):
-            idx = pending[fut]
+        def submit(idx, start):
+            pending[pool.submit(_solve_chunk, [variants[b] for b in idx], str(device),
+                                P.skel.dtype, start, settings)] = idx
+
+        pending = {}
+        for idx in chunks:
+            submit(idx, None if x0 is None else x0[idx].cpu())
+        while pending:
+            fut = next(as_completed(pending))
+            idx = pending.pop(fut)
             try:
                 x0_chunk, r, wall = fut.result()
             except BrokenProcessPool as e:
@@ -294,7 +434,20 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
             parts.append((idx, x0_chunk, r))
             if on_chunk is not None:
                 on_chunk(idx, Solution(P.select(idx), replace(r, wall_time=wall),
-                                       [variants[b] for b in idx], x0_chunk, wall))
+                                       [variants[b] for b in idx], x0_chunk, wall,
+                                       {j: extra[b] for j, b in enumerate(idx) if b in extra}))
+            if chains is not None and idx[0] in nxt:
+                a, b = idx[0], nxt[idx[0]]
+                good = (a, r.x[:1]) if r.status[0] == "converged" else last.get(a)
+                if good is None:
+                    extra[b] = {"started_from": _origin(base)}
+                    submit([b], None)
+                else:
+                    last[b] = good
+                    src = good[0]
+                    extra[b] = {"started_from": variants[src].name}
+                    submit([b], transfer_x(P.select([src]), good[1].to(P.skel.dtype),
+                                           P.select([b])).cpu())
         finished = True
     finally:
         # an error or an interrupt stops the workers at once; their chunks are lost, the
@@ -310,7 +463,7 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     x0 = torch.empty_like(res.x)
     for idx, x, _ in parts:
         x0[idx] = x.to(x0)
-    return Solution(P, res, list(variants), x0, res.wall_time)
+    return Solution(P, res, list(variants), x0, res.wall_time, extra)
 
 
 KINEMATIC_FAMILIES = ("contact_height", "contact_slip", "contact_drift", "toe_target", "swing_clearance",

@@ -159,14 +159,19 @@ def _done(out_dir: Path, name: str) -> dict | None:
     return s if s.get("status") == "converged" else None
 
 
-def _solve_batch_in_workers(cfg, batch, k, n_batches, rows, out_dir, args, tqdm):
-    """One batch on cfg.run.workers processes (`api.solve_in_processes`): each chunk's
-    variants are written as the chunk ends, so an interrupt keeps them. Returns an exit
-    code on error, else None."""
-    from .api import solve_in_processes
+def _solve_batch_by_parts(cfg, batch, k, n_batches, rows, out_dir, args, tqdm):
+    """One batch on cfg.run.workers processes (`api.solve_in_processes`), or along the
+    chains of solver.continuation (`api.solve_chains`): each variant is written as the
+    part of the batch that holds it ends, so an interrupt keeps it. Returns an exit code
+    on error, else None."""
+    from .api import solve_variants
     from .model import ModelError
 
-    bar = tqdm(total=len(batch), desc=f"batch {k + 1}/{n_batches} ({cfg.run.workers} workers)",
+    how = (f"chains along {cfg.solver.continuation}" if cfg.solver.continuation is not None
+           else "")
+    if cfg.run.workers > 1:
+        how = f"{how}, {cfg.run.workers} workers" if how else f"{cfg.run.workers} workers"
+    bar = tqdm(total=len(batch), desc=f"batch {k + 1}/{n_batches} ({how})",
                unit="variant", file=sys.stderr, dynamic_ncols=True) if tqdm else None
     n_conv = [0]
 
@@ -180,7 +185,7 @@ def _solve_batch_in_workers(cfg, batch, k, n_batches, rows, out_dir, args, tqdm)
             bar.set_postfix(converged=n_conv[0], refresh=True)
 
     try:
-        solve_in_processes(batch, cfg.run.workers, on_chunk=on_chunk)
+        solve_variants(batch, on_chunk=on_chunk)
     except (ModelError, ValueError) as e:
         return _err(str(e))
     finally:
@@ -220,14 +225,17 @@ def cmd_solve(args) -> int:
         print(f"{len(rows)} variant(s) already converged in {out_dir}: skipped "
               "(--overwrite solves them again)")
     bs = cfg.run.batch_size
-    batches = [todo[i:i + bs] for i in range(0, len(todo), bs)]
+    # a continuation's chains run through the whole sweep: one batch, whatever its size (the
+    # in-process solve batches one variant of each chain at a time)
+    chained = cfg.solver.continuation is not None and len(todo) > 1
+    batches = [todo] if chained else [todo[i:i + bs] for i in range(0, len(todo), bs)]
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is a dependency
         tqdm = None
     for k, batch in enumerate(batches):
-        if cfg.run.workers > 1 and len(batch) > 1:
-            err = _solve_batch_in_workers(cfg, batch, k, len(batches), rows, out_dir, args, tqdm)
+        if chained or (cfg.run.workers > 1 and len(batch) > 1):
+            err = _solve_batch_by_parts(cfg, batch, k, len(batches), rows, out_dir, args, tqdm)
             if err is not None:
                 return err
             continue

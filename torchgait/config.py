@@ -20,7 +20,9 @@ dataclass field below. Sections and what they hold:
                     lm_damping_update (gain | fixed),
                     lm_geodesic (>= 0, 0 off), lm_reuse (0 <= . < 1, 0 off), phases,
                     descent_* (the descent phase; descent_cycles 0 turns it off), penalty
-                    schedule, cost_scale, budgets, warm_start
+                    schedule, cost_scale, budgets, warm_start, continuation (a
+                    sweep axis along which each variant starts from its solved
+                    neighbour; null: every variant from the guess)
     output          rate_hz, usd (usda | usdc | none), plots, gif
     run             dtype, device, batch_size, workers (CPU processes per batch)
     dataset         backend (local | ray), ray_address, ray_num_cpus, keep_shards:
@@ -220,6 +222,10 @@ class SolverSection:
     """Continuation and L-BFGS settings (see torchgait.solve.penalty.SolverSettings).
 
     warm_start: resolved path of an earlier results.npz, or None.
+    continuation: a sweep axis as the sweep writes it (e.g. "slope"), or None: the variants
+        that differ only along it form a chain in the order of its values, and each starts
+        from its predecessor's solution (`api.solve_chains`). Both are the API's, not the
+        solver's.
     """
 
     method: str = "al"
@@ -252,6 +258,7 @@ class SolverSection:
     max_evals: int = 600
     history: int = 30
     warm_start: Path | None = None
+    continuation: str | None = None
 
 
 @dataclass(frozen=True)
@@ -605,6 +612,7 @@ _SCHEMA: dict[str, Any] = {
         "max_evals": _int(1),
         "history": _int(1),
         "warm_start": _warm_start,
+        "continuation": _opt_str,
     },
     "output": {
         "rate_hz": _num(gt=0, unit="Hz"),
@@ -834,8 +842,23 @@ def _build(data, ctx: _Ctx, *, path, default_name) -> RunConfig:
         ctx, "model.file", model_file, lambda: [ctx.base_dir or Path.cwd(), REPO_CONFIGS],
         "a model YAML file")
     _check_workers(ctx, sections["run"])
-    return RunConfig(name=name, **sections, sweep=_sweep(ctx, data.get("sweep")), path=path,
-                     model_path=model_path)
+    sweep = _sweep(ctx, data.get("sweep"))
+    _check_continuation(ctx, sections["solver"].continuation, sweep)
+    return RunConfig(name=name, **sections, sweep=sweep, path=path, model_path=model_path)
+
+
+def _check_continuation(ctx, axis, sweep: dict) -> None:
+    if axis is None:
+        return
+    if not sweep:
+        ctx.fail("solver.continuation", axis, "needs a sweep: it names the sweep axis along "
+                 "which each variant starts from its neighbour's solution (or null)")
+    if axis not in sweep:
+        ctx.fail("solver.continuation", axis, "must be one of the sweep's axes as written ("
+                 + ", ".join(sweep) + ") or null")
+    if len(sweep[axis]) < 2:
+        ctx.fail("solver.continuation", axis, f"sweep.{axis} has one value: there is no "
+                 "neighbour to start from (use null)")
 
 
 def _check_workers(ctx, run: RunSection) -> None:
