@@ -397,7 +397,7 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     base = variants[0].config
     chunks = _chunks(P.B, workers) if chains is None else [[c[0]] for c in chains]
     workers = min(workers, len(chunks))
-    nxt = {} if chains is None else {a: b for c in chains for a, b in zip(c, c[1:])}
+    nxt = {} if chains is None else {a: b for c in chains for a, b in zip(c[:-1], c[1:], strict=True)}
     last = {}           # chains: variant -> (index, x (1, n)) its chain's last converged
     extra = {c[0]: {"started_from": _origin(base)} for c in chains or []}
     threads = threads or max(1, torch.get_num_threads() // workers)
