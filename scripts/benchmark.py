@@ -60,11 +60,14 @@ def _grid(B: int) -> tuple[int, int]:
     return a, B // a
 
 
-def sweep_variants(config: Path, B: int):
-    """B variants: a grid of slopes in [0, 0.15] x statures in [1.55, 1.85] m."""
+def sweep_variants(config: Path, B: int, continuation: str | None = None):
+    """B variants: a grid of slopes in [0, 0.15] x statures in [1.55, 1.85] m; with
+    continuation (an axis: slope or stature) solved along its chains (solver.continuation)."""
     from torchgait.config import expand_variants, load_config
 
     cfg = load_config(config)
+    if continuation:
+        cfg = replace(cfg, solver=replace(cfg.solver, continuation=continuation))
     a, b = _grid(B)
     lin = lambda lo, hi, k: [round(lo + (hi - lo) * i / (k - 1), 6) for i in range(k)] \
         if k > 1 else [round((lo + hi) / 2, 6)]  # noqa: E731
@@ -144,14 +147,29 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1):
     """One batched solve from the initial guess; returns a dict of its measurements.
     workers > 1: the batch on that many CPU processes (torchgait.api.solve_in_processes;
     the wall time includes starting them)."""
-    from torchgait.api import build_problem, solve_in_processes, solve_phases, solver_settings
+    from torchgait.api import (
+        build_problem,
+        continuation_chains,
+        solve_chains,
+        solve_in_processes,
+        solve_phases,
+        solver_settings,
+    )
     from torchgait.gait.guess import initial_guess
 
     t0 = time.perf_counter()
     s = solver_settings(variants[0].config)
     s = replace(s, max_evals=min(s.max_evals, max_evals) if max_evals else s.max_evals,
                 max_iter=min(s.max_iter, max_iter) if max_iter else s.max_iter)
-    if workers > 1 and len(variants) > 1:
+    axis = variants[0].config.solver.continuation
+    started = None
+    if axis is not None and len(variants) > 1:
+        with PeakRSS(device) as mem:
+            sol = solve_chains(variants, continuation_chains(variants, axis), device=device,
+                               dtype=dtype, settings=s, workers=workers)
+        P, res = sol.problem, sol.result
+        started = [sol.extra[b]["started_from"] for b in range(P.B)]
+    elif workers > 1 and len(variants) > 1:
         with PeakRSS(device) as mem:
             sol = solve_in_processes(variants, workers, device=device, dtype=dtype, settings=s)
         P, res = sol.problem, sol.result
@@ -172,7 +190,8 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1):
                 cost_median=_med(res.cost), costs=res.cost.tolist(),
                 variants=[v.name for v in variants],
                 peak_mib=mem.peak_mib, workers=workers if len(variants) > 1 else 1,
-                settings=dict(inner=s.inner, max_evals=s.max_evals, max_iter=s.max_iter))
+                settings=dict(inner=s.inner, max_evals=s.max_evals, max_iter=s.max_iter),
+                **({} if started is None else dict(continuation=axis, started_from=started)))
 
 
 def _med(t: torch.Tensor) -> float:
@@ -193,17 +212,25 @@ def _worst_normalised(variants, x) -> list[float]:
     return ratios.max(-1).values.cpu().tolist()
 
 
-def peer_solve(name, variants, max_iter, max_time):
-    """Variants one after another through peer `name`, float64 on the CPU."""
-    from torchgait.api import build_problem
+def peer_solve(name, variants, max_iter, max_time, chained=False):
+    """Variants one after another through peer `name`, float64 on the CPU; chained: the
+    variants are one chain of a continuation, and each starts from the peer's own solution
+    of the last one before it that converged (as torchgait's chains do), else the guess."""
+    from torchgait.api import build_problem, transfer_x
     from torchgait.gait.guess import initial_guess
     from torchgait.solve.nlp import PEERS, GaitNLP
 
     out = []
+    last = None         # (problem, x (1, n), name) of the last converged variant
     for v in variants:
         t0 = time.perf_counter()
         P = build_problem([v], device="cpu", dtype=torch.float64)
-        x0 = initial_guess(P)[0].numpy()
+        if chained and last is not None:
+            x0 = transfer_x(last[0], last[1], P)[0].numpy()
+            started = last[2]
+        else:
+            x0 = initial_guess(P)[0].numpy()
+            started = "initial guess"
         with PeakRSS(torch.device("cpu")) as mem:
             nlp = GaitNLP(P)
             t_setup = time.perf_counter() - t0
@@ -213,7 +240,9 @@ def peer_solve(name, variants, max_iter, max_time):
                         jacobians=r.jacobians, converged=r.converged, worst_violation=r.worst,
                         cost=r.cost, message=r.message, eval_s=r.time_eval,
                         peak_mib=mem.peak_mib, n=nlp.n, m=nlp.m, nnz=len(nlp.jac_rows),
-                        colors=nlp.n_colors))
+                        colors=nlp.n_colors, started_from=started))
+        if chained and r.converged:
+            last = (P, torch.as_tensor(r.x, dtype=torch.float64)[None], v.name)
         print(f"  {name} {v.name}: {out[-1]['wall_s']:.1f} s, {r.iterations} it, "
               f"converged={r.converged}, worst={r.worst:.3g}, {r.message[:60]}", flush=True)
     return out
@@ -268,6 +297,18 @@ def _median_row(runs: list[dict]) -> dict:
     return row
 
 
+def peer_per_gait(runs: list[dict], cold_share: float | None) -> float:
+    """A peer's time per gait (s) from its runs: their mean; for a chain (runs that record
+    started_from, cold_share the share of torchgait's variants that start from the guess,
+    chains / B), cold_share x the mean of the runs from the guess + the rest x the mean of
+    those from a neighbour, so that the peer's mix of cold and warm starts is torchgait's."""
+    cold = [r["wall_s"] for r in runs if r.get("started_from", "initial guess") == "initial guess"]
+    warm = [r["wall_s"] for r in runs if r.get("started_from", "initial guess") != "initial guess"]
+    if cold_share is None or not cold or not warm:
+        return statistics.fmean(r["wall_s"] for r in runs)
+    return cold_share * statistics.fmean(cold) + (1 - cold_share) * statistics.fmean(warm)
+
+
 def _fmt(v, spec=".3g"):
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
@@ -292,7 +333,11 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
          "samples (torchgait's check, worst repeat); `worst viol.` is the median over the "
          "variants of the worst family's max violation divided by its tolerance (<= 1 is "
          "feasible); `cost` is the median weighted cost (the paper's UTP scale); peak memory "
-         "is the resident-set growth during the solve (the worker processes' included).", "",
+         "is the resident-set growth during the solve (the worker processes' included)."
+         + (f" The sweep batches were solved along chains of `{info['continuation']}` "
+            "(solver.continuation): the variants that differ only in it, in its order, each "
+            "from the solution of its predecessor (the first from the guess)."
+            if info.get("continuation") else ""), "",
          "## torchgait, batched", "",
          "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
          "evaluations (median / max) | worst viol. (median / max) | conv. | cost | peak MiB "
@@ -318,7 +363,12 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
               "variant; per-gait time is the mean over those variants (setup, i.e. the "
               "Jacobian's sparsity pattern and colouring, included), and the peer's time "
               "for B gaits is extrapolated as B x that, since a peer solves one gait after "
-              "another.", "",
+              "another."
+              + (f" With the continuation the peers solved the first chain's variants, each "
+                 f"from the peer's own solution of the one before it; the per-gait time is "
+                 f"weighted as torchgait's batch is made: {info['peer_cold_share']:.3f} x the "
+                 f"mean of the runs from the guess + the rest x the mean of those from a "
+                 f"neighbour (`peer_per_gait`)." if info.get("peer_cold_share") else ""), "",
               "| peer | variants run | per gait (s) | iterations (mean) | f+grad / Jacobian "
               "evals (mean) | worst viol. (median) | conv. | cost (median) | stop reason "
               "(first) |",
@@ -326,7 +376,9 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
         for name, p in ran.items():
             rs = p["runs"]
             mean = lambda k: statistics.fmean(r[k] for r in rs)  # noqa: E731,B023
-            L.append(f"| {name} | {len(rs)} | {mean('wall_s'):.1f} | {mean('iterations'):.0f} | "
+            L.append(f"| {name} | {len(rs)} | "
+                     f"{peer_per_gait(rs, info.get('peer_cold_share')):.1f} | "
+                     f"{mean('iterations'):.0f} | "
                      f"{mean('points'):.0f} / {mean('jacobians'):.0f} | "
                      f"{_fmt(statistics.median(r['worst_violation'] for r in rs))} | "
                      f"{sum(r['converged'] for r in rs)}/{len(rs)} | "
@@ -342,7 +394,7 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
                 if all(x["message"].startswith("not run") for x in p["runs"]):
                     cells += ["not run", "n/a"]  # refused the problem: no time to compare
                     continue
-                pg = statistics.fmean(x["wall_s"] for x in p["runs"])
+                pg = peer_per_gait(p["runs"], info.get("peer_cold_share"))
                 cells += [f"{pg:.1f}", f"{r['per_gait_s'] / pg:.3f}"]
             L.append(f"| {r['problem']} | {r['dtype']} | {r['B']} | {r['per_gait_s']:.2f} | "
                      f"{r['converged']}/{r['B']} | " + " | ".join(cells) + " |")
@@ -450,6 +502,10 @@ def main(argv=None) -> int:
     ap.add_argument("--peer-max-iter", type=int, default=3000)
     ap.add_argument("--peer-max-time", type=float, default=180.0, help="wall s per peer variant")
     ap.add_argument("--throughput", action="store_true", help="also time merit+grad / Jacobian")
+    ap.add_argument("--continuation", default="", choices=["", "slope", "stature"],
+                    help="solve the sweep batches along chains of this axis, each variant "
+                         "from its solved neighbour (solver.continuation), and the peers "
+                         "along the first chain likewise ('': every variant from the guess)")
     ap.add_argument("--tiny", action="store_true", help="a one-step problem (smoke test)")
     ap.add_argument("--config", default=str(ROOT / "configs" / "level.yaml"))
     ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
@@ -487,7 +543,7 @@ def main(argv=None) -> int:
         if args.tiny:
             return tiny_variants(B)
         return level_variants(args.config) if problem == "level" else \
-            sweep_variants(Path(args.sweep_config), B)
+            sweep_variants(Path(args.sweep_config), B, args.continuation or None)
 
     def checkpoint():
         # the raw numbers so far, after every case: an interrupted run keeps them
@@ -522,7 +578,15 @@ def main(argv=None) -> int:
     from torchgait.solve.nlp import peer_available
 
     peer_B = max(args.batches)
-    pvs = variants("sweep", peer_B)[:args.peer_variants]
+    pvs = variants("sweep", peer_B)
+    chains = None
+    if args.continuation and not args.tiny:
+        from torchgait.api import continuation_chains
+
+        # the peers follow the first chain, as far as --peer-variants goes
+        chains = continuation_chains(pvs, args.continuation)
+        pvs = [pvs[b] for b in chains[0]]
+    pvs = pvs[:args.peer_variants]
     for name in args.peers:
         why = peer_available(name)
         if why is not None:
@@ -530,7 +594,8 @@ def main(argv=None) -> int:
             peers[name] = {"missing": why}
             continue
         print(f"peer {name}: {len(pvs)} variant(s), sequential", flush=True)
-        peers[name] = {"runs": peer_solve(name, pvs, args.peer_max_iter, args.peer_max_time)}
+        peers[name] = {"runs": peer_solve(name, pvs, args.peer_max_iter, args.peer_max_time,
+                                          chained=chains is not None)}
         checkpoint()
 
     from torchgait.solve.penalty import SolverSettings
@@ -549,6 +614,8 @@ def main(argv=None) -> int:
                        f"kinematic_phase={base.solver.kinematic_phase}",
                 peer_variants=len(pvs), peer_B=peer_B, peer_max_iter=args.peer_max_iter,
                 peer_max_time=args.peer_max_time, total_s=time.perf_counter() - t_all,
+                continuation=args.continuation or None,
+                peer_cold_share=None if chains is None else len(chains) / peer_B,
                 defaults=dict(vars(SolverSettings())), pattern_cache=pattern_cache,
                 **_versions(),
                 notes=["No GPU was available to this run: `--device cuda` was not measured."]

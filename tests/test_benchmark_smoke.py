@@ -94,3 +94,16 @@ def test_walks_script_parses_its_overrides(load_script):
         walks._override("nosuch=1", names)
     with pytest.raises(SystemExit, match="expected NAME=VALUE"):
         walks._override("max_step", names)
+
+
+def test_a_peers_chain_is_weighted_as_torchgaits_batch(bench):
+    """peer_per_gait: plain mean without a continuation; along a chain, the share of cold
+    starts that torchgait's batch has (chains / B) times the cold runs' mean, the rest
+    times the warm runs' mean."""
+    runs = [dict(wall_s=100.0, started_from="initial guess"),
+            dict(wall_s=20.0, started_from="v0"), dict(wall_s=40.0, started_from="v1")]
+    assert bench.peer_per_gait(runs, None) == pytest.approx(160 / 3)
+    assert bench.peer_per_gait(runs, 0.125) == pytest.approx(0.125 * 100 + 0.875 * 30)
+    assert bench.peer_per_gait(runs[:1], 0.125) == 100.0
+    vs = bench.sweep_variants(ROOT / "configs" / "sweep_slope_stature.yaml", 4, "slope")
+    assert {v.config.solver.continuation for v in vs} == {"slope"}
