@@ -288,7 +288,7 @@ def _median_row(runs: list[dict]) -> dict:
     row = {k: statistics.median(r[k] for r in runs) for k in keys}
     row["converged"] = min(r["converged"] for r in runs)  # the worst repeat: honest
     row["status"] = runs[0]["status"]
-    for k in ("costs", "variants", "iterations"):
+    for k in ("costs", "variants", "iterations", "continuation", "started_from"):
         if k in runs[0]:
             row[k] = runs[0][k]
     row["settings"] = runs[0]["settings"]

@@ -246,12 +246,16 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
     last variant before it in its chain that converged (`transfer_x`), or from the guess
     where none did.
 
-    A sweep's neighbours are near each other's solutions, and a solved neighbour is a
-    better start than the guess: on the benchmark's 8 x 8 slope x stature grid a chain of
-    eight slopes (0 .. 0.15, stature 1.76 m) took 478 iterations against 1047 from the
-    guess, and ended at lower costs on six of the eight (docs/benchmark_notes.md). It also
-    keeps the variants of a chain in one family of motions, where solves from the guess
-    land in different local minima from one variant to the next.
+    A sweep's neighbours are near each other's solutions, and a solved neighbour can be a
+    much better start than the guess. On the benchmark's 8 x 8 grid of slopes 0 .. 0.15 x
+    statures 1.55 .. 1.85 m, chains along the slope took 4125 variant-iterations against
+    8373 from the guess, all 64 converged either way, and the costs came out lower on 38
+    variants, higher on 18 and equal on the 8 chains' first (geometric mean of the ratios
+    0.22): solves from the guess land in different local minima from one variant to the
+    next, a chain keeps to one family of motions. Along the stature it pays less: the same
+    joint angles on a shorter body put the feet off their targets (one step from 1.76 to
+    1.72 m took 101 iterations against 81 from the guess). docs/benchmark_notes.md has
+    the figures.
 
     With workers > 1 (and more than one chain), `solve_in_processes` solves the variants one
     at a time in its worker processes, each variant as soon as its predecessor has ended;

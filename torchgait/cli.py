@@ -184,8 +184,15 @@ def _solve_batch_by_parts(cfg, batch, k, n_batches, rows, out_dir, args, tqdm):
             bar.update(len(idx))
             bar.set_postfix(converged=n_conv[0], refresh=True)
 
+    def progress(e):
+        # in this process (a continuation's batches of one variant per chain): the batch
+        # being solved, between the variants' ends
+        if bar is not None:
+            bar.set_postfix(converged=n_conv[0], at=f"{e.get('phase', '')} it {e['iteration']}",
+                            running=e["running"], worst=_progress_worst(e), refresh=True)
+
     try:
-        solve_variants(batch, on_chunk=on_chunk)
+        solve_variants(batch, on_chunk=on_chunk, progress=progress)
     except (ModelError, ValueError) as e:
         return _err(str(e))
     finally:
