@@ -303,12 +303,7 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
         for j, ci in enumerate(live):
             if sol.result.status[j] == "converged":
                 last[ci] = (idx[j], sol.result.x[j:j + 1])
-    res = _cat_results(parts, P.B)
-    res.wall_time = time.perf_counter() - t0
-    x0 = torch.empty_like(res.x)
-    for idx, x, _ in parts:
-        x0[idx] = x.to(x0)
-    return Solution(P, res, list(variants), x0, res.wall_time, extra)
+    return _joined_solution(P, variants, parts, t0, extra)
 
 
 # ------------------------------------------------------------------ worker processes
@@ -346,6 +341,17 @@ def _cat_results(parts: list, B: int):
                        cat("evaluations"), cat("outer"), cat("rho"),
                        {k: torch.stack([r.violation[k][j] for r, j in order]) for k in keys},
                        cat("cost"), 0.0, [e for _, _, r in parts for e in r.log])
+
+
+def _joined_solution(P: GaitProblem, variants, parts: list, t0: float, extra: dict) -> Solution:
+    """The Solution of all of P's variants from [(indices, x0, SolveResult)] covering them,
+    its wall time since t0 (perf_counter)."""
+    res = _cat_results(parts, P.B)
+    res.wall_time = time.perf_counter() - t0
+    x0 = torch.empty_like(res.x)
+    for idx, x, _ in parts:
+        x0[idx] = x.to(x0)
+    return Solution(P, res, list(variants), x0, res.wall_time, extra)
 
 
 def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dtype=None,
@@ -462,12 +468,7 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
             for proc in list(procs.values()):
                 proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
-    res = _cat_results(parts, P.B)
-    res.wall_time = time.perf_counter() - t0
-    x0 = torch.empty_like(res.x)
-    for idx, x, _ in parts:
-        x0[idx] = x.to(x0)
-    return Solution(P, res, list(variants), x0, res.wall_time, extra)
+    return _joined_solution(P, variants, parts, t0, extra)
 
 
 KINEMATIC_FAMILIES = ("contact_height", "contact_slip", "contact_drift", "toe_target", "swing_clearance",
