@@ -164,6 +164,8 @@ def test_solve_with_continuation_writes_every_variant_and_where_it_started(tmp_p
     for d in dirs:
         s = json.loads((d / "summary.json").read_text())
         assert s["status"] != "converged" and s["started_from"] == "initial guess"
+    rows = (tmp_path / "c" / "summary.csv").read_text().splitlines()
+    assert "started_from" in rows[0].split(",") and rows[1].count("initial guess") == 1
 
 
 def test_progress_shows_a_feasible_violation_below_one():

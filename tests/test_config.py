@@ -409,6 +409,15 @@ def test_with_overrides():
         with_overrides(cfg, batch_size=0)
     with pytest.raises(TypeError):
         with_overrides(cfg, slope=0.1)
+    chained = with_overrides(cfg, continuation="slope")
+    assert chained.solver.continuation == "slope"
+    assert {v.config.solver.continuation for v in expand_variants(chained)} == {"slope"}
+    assert with_overrides(chained, continuation="none").solver.continuation is None
+    with pytest.raises(ConfigError, match="<command line>: solver.continuation = 'slop': must be "
+                                          "one of the sweep's axes as written"):
+        with_overrides(cfg, continuation="slop")
+    with pytest.raises(ConfigError, match="solver.continuation = 'slope': needs a sweep"):
+        with_overrides(load_config(CONFIGS / "level.yaml"), continuation="slope")
 
 
 @pytest.mark.parametrize("name", [*PAPER, "sweep_slope_stature.yaml"])

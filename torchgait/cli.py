@@ -107,6 +107,8 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 
     buf = io.StringIO()
     keys = list(SUMMARY_COLUMNS)
+    if any("started_from" in r for r in rows):      # solver.continuation: where each began
+        keys.append("started_from")
     extra = sorted({k for r in rows for k in r.get("params", {})})
     w = csv.writer(buf)
     w.writerow(keys + extra)
@@ -207,7 +209,7 @@ def cmd_solve(args) -> int:
     try:
         cfg = load_config(args.config)
         cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
-                             workers=args.workers)
+                             workers=args.workers, continuation=args.continuation)
         variants = expand_variants(cfg)
     except ConfigError as e:
         return _err(str(e))
@@ -455,6 +457,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--batch-size", type=int, help="variants per batched solve (run.batch_size)")
     s.add_argument("--workers", type=int, help="CPU processes per batch, torch's threads "
                    "divided among them (run.workers)")
+    s.add_argument("--continuation", metavar="AXIS",
+                   help="solve the sweep along chains of AXIS (a sweep axis as written, "
+                   "e.g. slope), each variant from its solved neighbour; none: every variant "
+                   "from the guess (solver.continuation)")
     s.add_argument("--audit", action="store_true",
                    help="also integrate every constraint's violation over continuous time "
                    "(torchdiffeq) into summary.json (slow: ~10 s per variant)")

@@ -958,10 +958,15 @@ def expand_variants(cfg: RunConfig) -> list[Variant]:
 
 
 def with_overrides(cfg: RunConfig, *, device=None, dtype=None, batch_size=None, workers=None,
-                   source="<command line>") -> RunConfig:
-    """cfg with CLI overrides of run.device / run.dtype / run.batch_size / run.workers
-    (None = keep)."""
+                   continuation=None, source="<command line>") -> RunConfig:
+    """cfg with CLI overrides of run.device / run.dtype / run.batch_size / run.workers and
+    solver.continuation ("none": off) (None = keep)."""
     ctx = _Ctx(source, None)
+    if continuation is not None:
+        axis = None if continuation == "none" else _opt_str(ctx, "solver.continuation",
+                                                             continuation)
+        _check_continuation(ctx, axis, cfg.sweep)
+        cfg = replace(cfg, solver=replace(cfg.solver, continuation=axis))
     given = {"device": device, "dtype": dtype, "batch_size": batch_size, "workers": workers}
     values = {k: _SCHEMA["run"][k](ctx, f"run.{k}", v) for k, v in given.items() if v is not None}
     if not values:
