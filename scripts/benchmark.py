@@ -144,7 +144,8 @@ def _sync(device):
 
 
 def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1):
-    """One batched solve from the initial guess; returns a dict of its measurements.
+    """One batched solve from the initial guess, or along chains where the variants' configs
+    set solver.continuation (torchgait.api.solve_chains); returns a dict of its measurements.
     workers > 1: the batch on that many CPU processes (torchgait.api.solve_in_processes;
     the wall time includes starting them)."""
     from torchgait.api import (
@@ -394,7 +395,10 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
                 if all(x["message"].startswith("not run") for x in p["runs"]):
                     cells += ["not run", "n/a"]  # refused the problem: no time to compare
                     continue
-                pg = peer_per_gait(p["runs"], info.get("peer_cold_share"))
+                st = r.get("started_from")      # this row's own share of cold starts
+                share = (sum(x == "initial guess" for x in st) / len(st) if st
+                         else info.get("peer_cold_share"))
+                pg = peer_per_gait(p["runs"], share)
                 cells += [f"{pg:.1f}", f"{r['per_gait_s'] / pg:.3f}"]
             L.append(f"| {r['problem']} | {r['dtype']} | {r['B']} | {r['per_gait_s']:.2f} | "
                      f"{r['converged']}/{r['B']} | " + " | ".join(cells) + " |")
@@ -522,6 +526,9 @@ def main(argv=None) -> int:
     if raw == out:
         ap.error(f"--out {args.out!r} ends in .json, the name of the raw numbers beside the "
                  f"report: give the report's file name (e.g. {str(out.with_suffix('.md'))!r})")
+    if args.continuation and args.tiny:
+        ap.error("--continuation with --tiny: the tiny problem's variants are not a sweep of "
+                 "slopes and statures")
     if args.peers == ["none"]:
         args.peers = []
     for d in args.dtype:

@@ -384,7 +384,7 @@ def test_a_chain_starts_each_variant_from_its_predecessors_solution():
         torch.set_num_threads(threads)
     from torchgait.api import solve_chains
 
-    par = solve_chains(variants, [[0, 2], [1, 3]], workers=2)
+    par = solve_chains(variants, [[0, 2], [1, 3]], workers=2, threads=1)
     assert torch.equal(par.result.x, R.x) and par.result.status == R.status
     assert torch.equal(par.x0, sol.x0) and par.extra == sol.extra
 
@@ -403,3 +403,54 @@ def test_a_chain_link_whose_predecessor_failed_starts_from_the_guess():
         range(4), "initial guess")
     with pytest.raises(ValueError, match="every variant's index once"):
         solve_chains(variants, [[0, 2], [1]], workers=1)
+    with pytest.raises(ValueError, match="non-empty"):
+        solve_chains(variants, [[0, 1, 2, 3], []], workers=1)
+    with pytest.raises(ValueError, match="first variants only"):
+        solve_chains(variants, [[0, 2], [1, 3]], workers=1, starts={2: (sol.x0[2], "x")})
+
+
+def test_a_chain_goes_on_from_its_last_converged_variant(monkeypatch):
+    """The bookkeeping of solve_chains in this process, with a stand-in solve (x0 + 1,
+    'converged' but for the variant named): a link after a failed one starts from the last
+    converged one before it; a chain's first variant from its `starts` entry; batches of at
+    most run.batch_size."""
+    from torchgait import api
+
+    cfg = {**TINY, "sweep": {"stature": [1.6, 1.9], "slope": [0.0, 0.1, 0.2]},
+           "run": {"batch_size": 1}, "solver": {"continuation": "slope"}}
+    variants = expand_variants(config_from_dict(cfg))       # chains [0, 1, 2], [3, 4, 5]
+    failing = variants[1].name
+    batches = []
+
+    def fake(vs, *, x0, **kw):
+        batches.append([v.name for v in vs])
+        P = api.build_problem(vs)
+        res = _result(P, x0 + 1.0, ["max_iter" if v.name == failing else "converged"
+                                    for v in vs])
+        return api.Solution(P, res, list(vs), x0, 0.0)
+
+    monkeypatch.setattr(api, "solve_variants", fake)
+    P = api.build_problem(variants)
+    head = initial_guess(P.select([3]))[0] + 0.5
+    sol = api.solve_chains(variants, api.continuation_chains(variants, "slope"), workers=1,
+                           starts={3: (head, "an earlier run")})
+    assert all(len(b) == 1 for b in batches) and len(batches) == 6
+    started = {b: e["started_from"] for b, e in sol.extra.items()}
+    assert started == {0: "initial guess", 1: variants[0].name, 2: variants[0].name,
+                       3: "an earlier run", 4: variants[3].name, 5: variants[4].name}
+    x = sol.result.x
+    assert torch.equal(sol.x0[3], head)
+    assert torch.equal(sol.x0[2], api.transfer_x(P.select([0]), x[:1], P.select([2]))[0])
+    assert torch.equal(sol.x0[5], api.transfer_x(P.select([4]), x[4:5], P.select([5]))[0])
+
+
+def test_a_float32_transfer_of_durations_at_their_bound_is_finite():
+    from torchgait.api import transfer_x
+
+    variants = expand_variants(config_from_dict(TINY))
+    P = build_problem(variants, dtype=torch.float32)
+    x = initial_guess(P)[:1].clone()
+    x[:, -(P.G + 4):] = -25.0                           # every duration at its bound
+    y = transfer_x(P.select([0]), x, P.select([1]))
+    assert torch.isfinite(y).all()
+    assert (P.select([1]).unpack(y)[1] > P.d_min[1]).all()

@@ -158,7 +158,7 @@ def test_solve_with_continuation_writes_every_variant_and_where_it_started(tmp_p
                        "{max_evals: 6, max_inner: 3, max_iter: 6, continuation: slope}")
     code, _, err = run(capsys, "solve", str(cfg), "--out", str(tmp_path / "c"),
                        "--batch-size", "1")
-    assert code == 1 and "chains along slope" in err
+    assert code == 1 and "2 chain(s) along slope" in err
     dirs = sorted(p for p in (tmp_path / "c").iterdir() if p.is_dir())
     assert len(dirs) == 4
     for d in dirs:
@@ -195,3 +195,36 @@ def test_cache_command_lists_and_clears_only_its_entries(tmp_path, capsys, monke
     monkeypatch.setenv(cache.ENV, "off")
     code, out, _ = run(capsys, "cache")
     assert code == 0 and "off" in out
+
+
+def test_a_rerun_starts_a_chain_from_the_converged_variant_on_disk(tmp_path):
+    """_chains_to_solve: a converged variant already in --out splits its chain, and the
+    variant after it starts from its results.npz (warm_start_x), named in started_from."""
+    import json as _json
+
+    import torch
+
+    from torchgait.api import build_problem, warm_start_x
+    from torchgait.cli import _chains_to_solve
+    from torchgait.config import expand_variants, load_config
+    from torchgait.export.results import dense_arrays, write_results_npz
+    from torchgait.gait.guess import initial_guess
+
+    cfg = load_config(_tiny_config(tmp_path, "{gif: false}", "{slope: [0.0, 0.1, 0.2]}",
+                                   "{continuation: slope}"))
+    variants = expand_variants(cfg)
+    done = variants[1]
+    P = build_problem([done])
+    (tmp_path / "out" / done.name).mkdir(parents=True)
+    write_results_npz(tmp_path / "out" / done.name / "results.npz",
+                      dense_arrays(P, initial_guess(P), 0))
+    (tmp_path / "out" / done.name / "summary.json").write_text(
+        _json.dumps({"status": "converged"}))
+    todo = [variants[0], variants[2]]
+    chains, starts = _chains_to_solve(cfg, variants, todo, tmp_path / "out")
+    assert chains == [[0], [1]] and set(starts) == {1}
+    x, origin = starts[1]
+    assert origin == done.name
+    want = warm_start_x(build_problem([variants[2]]),
+                        tmp_path / "out" / done.name / "results.npz")[0]
+    assert torch.equal(x, want)

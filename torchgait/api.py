@@ -105,10 +105,14 @@ def warm_start_x(problem: GaitProblem, path) -> torch.Tensor:
 def _pack_within_bounds(problem: GaitProblem, ctrl: torch.Tensor, stage: torch.Tensor,
                         outer: torch.Tensor) -> torch.Tensor:
     """problem.pack of (B, D, n_ctrl), (B, G), (B, 4) with the durations lifted just above
-    problem's bounds where they are not (another variant's d_min may be lower)."""
+    problem's bounds where they are not (another variant's d_min may be lower, and a
+    duration at its bound comes back from softplus as the bound itself). The margin is
+    relative, 1e-9 or 8 of the dtype's epsilon if larger (float32: d_min * (1 + 1e-9) is
+    d_min, and the packed variable would be log 0)."""
     k = problem.settings.segments_per_stage
-    stage = torch.maximum(stage, problem.d_min[:, None] * (1 + 1e-9))
-    outer = torch.maximum(outer, problem.d_min[:, None] / k * (1 + 1e-9))
+    lift = 1 + max(1e-9, 8 * torch.finfo(stage.dtype).eps)
+    stage = torch.maximum(stage, problem.d_min[:, None] * lift)
+    outer = torch.maximum(outer, problem.d_min[:, None] / k * lift)
     return problem.pack(ctrl, stage, outer)
 
 
@@ -197,7 +201,8 @@ class Solution:
 
 def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress=None,
                    x0: torch.Tensor | None = None, settings: SolverSettings | None = None,
-                   workers: int | None = None, on_chunk=None) -> Solution:
+                   workers: int | None = None, on_chunk=None,
+                   continuation: bool = True) -> Solution:
     """Build, guess (or warm start) and solve one batch of variants.
 
     settings: the solver's settings (None: the config's `solver:` section). workers: CPU
@@ -205,11 +210,12 @@ def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress
     `run.workers`; see `solve_in_processes`, which takes on_chunk too); 1 solves the batch
     in this process, reporting each iteration to progress(event). With the config's
     `solver.continuation` set and no x0, the variants are solved as chains along that axis
-    (`solve_chains`).
+    (`solve_chains`); continuation False solves them from x0 or the guess all the same.
     """
     base = variants[0].config
     workers = base.run.workers if workers is None else workers
-    if base.solver.continuation is not None and x0 is None and len(variants) > 1:
+    if continuation and base.solver.continuation is not None and x0 is None \
+            and len(variants) > 1:
         return solve_chains(variants, continuation_chains(variants, base.solver.continuation),
                             device=device, dtype=dtype, progress=progress, settings=settings,
                             workers=workers, on_chunk=on_chunk)
@@ -240,11 +246,12 @@ def _origin(base: RunConfig) -> str:
 
 def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=None, dtype=None,
                  progress=None, settings: SolverSettings | None = None,
-                 workers: int | None = None, on_chunk=None) -> Solution:
+                 workers: int | None = None, on_chunk=None, threads: int | None = None,
+                 starts: dict | None = None) -> Solution:
     """The variants solved along chains (`continuation_chains`): each chain's first variant
-    starts from the guess (or solver.warm_start), each later one from the solution of the
-    last variant before it in its chain that converged (`transfer_x`), or from the guess
-    where none did.
+    starts from the guess (or solver.warm_start, where set), each later one from the
+    solution of the last variant before it in its chain that converged (`transfer_x`), or
+    from the guess (or solver.warm_start) where none did.
 
     A sweep's neighbours are near each other's solutions, and a solved neighbour can be a
     much better start than the guess. On the benchmark's 8 x 8 grid of slopes 0 .. 0.15 x
@@ -258,8 +265,11 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
     the figures.
 
     With workers > 1 (and more than one chain), `solve_in_processes` solves the variants one
-    at a time in its worker processes, each variant as soon as its predecessor has ended;
-    otherwise this process solves the chains' k-th variants as one batch, for k = 1, 2, ...
+    at a time in its worker processes (of `threads` threads each, as there), each variant as
+    soon as its predecessor has ended; otherwise this process solves the chains' k-th
+    variants as batches of at most run.batch_size, for k = 1, 2, ...
+    starts: {index of a chain's first variant: (x (n,), what it is)}, that variant's start
+    instead of the guess (a rerun's converged predecessor read from its results.npz, say).
     The returned Solution holds every variant in the order given (its wall_time the
     whole run's); its `extra` names, per variant, what it started from (summary.json's
     `started_from`). on_chunk(indices, Solution) is called as variants end, as in
@@ -268,41 +278,52 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
     """
     base = _check_same_structure(variants)
     workers = base.run.workers if workers is None else workers
-    if sorted(b for c in chains for b in c) != list(range(len(variants))):
-        raise ValueError("solve_chains: the chains must hold every variant's index once")
+    if any(not c for c in chains) or \
+            sorted(b for c in chains for b in c) != list(range(len(variants))):
+        raise ValueError("solve_chains: the chains must be non-empty and hold every variant's "
+                         "index once")
+    starts = starts or {}
+    if set(starts) - {c[0] for c in chains}:
+        raise ValueError("solve_chains: starts are for the chains' first variants only")
     if workers > 1 and len(chains) > 1:
         return solve_in_processes(variants, workers, device=device, dtype=dtype,
-                                  settings=settings, on_chunk=on_chunk, chains=chains)
+                                  settings=settings, on_chunk=on_chunk, chains=chains,
+                                  threads=threads, starts=starts)
     t0 = time.perf_counter()
     P = build_problem(variants, device=device, dtype=dtype)
     settings = settings or solver_settings(base)
     last: list = [None] * len(chains)       # per chain: (index, x (1, n)) last converged
     parts, extra = [], {}
     K = max(len(c) for c in chains)
+    width = base.run.batch_size
     for k in range(K):
         live = [ci for ci, c in enumerate(chains) if k < len(c)]
-        idx = [chains[ci][k] for ci in live]
-        sub = P.select(idx)
-        x0 = _starts(sub, base)
-        for j, ci in enumerate(live):
-            if last[ci] is None:
-                extra[idx[j]] = {"started_from": _origin(base)}
-                continue
-            a, xa = last[ci]
-            x0[j] = transfer_x(P.select([a]), xa, P.select([idx[j]]))[0]
-            extra[idx[j]] = {"started_from": variants[a].name}
-        step = None if progress is None else (
-            lambda e, k=k: progress({**e, "phase": f"link {k + 1}/{K} {e.get('phase', '')}"
-                                     .rstrip()}))
-        sol = solve_variants([variants[b] for b in idx], device=device, dtype=dtype,
-                             progress=step, x0=x0, settings=settings, workers=1)
-        sol.extra = {j: extra[b] for j, b in enumerate(idx)}
-        parts.append((idx, sol.x0, sol.result))
-        if on_chunk is not None:
-            on_chunk(idx, sol)
-        for j, ci in enumerate(live):
-            if sol.result.status[j] == "converged":
-                last[ci] = (idx[j], sol.result.x[j:j + 1])
+        for lo in range(0, len(live), width):
+            group = live[lo:lo + width]
+            idx = [chains[ci][k] for ci in group]
+            x0 = _starts(P.select(idx), base)
+            for j, (ci, b) in enumerate(zip(group, idx, strict=True)):
+                if last[ci] is not None:
+                    a, xa = last[ci]
+                    x0[j] = transfer_x(P.select([a]), xa, P.select([b]))[0]
+                    extra[b] = {"started_from": variants[a].name}
+                elif b in starts:
+                    x0[j] = starts[b][0].to(x0)
+                    extra[b] = {"started_from": starts[b][1]}
+                else:
+                    extra[b] = {"started_from": _origin(base)}
+            step = None if progress is None else (
+                lambda e, k=k: progress({**e, "phase": f"link {k + 1}/{K} "
+                                         f"{e.get('phase', '')}".rstrip()}))
+            sol = solve_variants([variants[b] for b in idx], device=device, dtype=dtype,
+                                 progress=step, x0=x0, settings=settings, workers=1)
+            sol.extra = {j: extra[b] for j, b in enumerate(idx)}
+            parts.append((idx, sol.x0, sol.result))
+            if on_chunk is not None:
+                on_chunk(idx, sol)
+            for j, ci in enumerate(group):
+                if sol.result.status[j] == "converged":
+                    last[ci] = (idx[j], sol.result.x[j:j + 1])
     return _joined_solution(P, variants, parts, t0, extra)
 
 
@@ -313,8 +334,9 @@ def _worker_init(threads: int) -> None:
 
 def _solve_chunk(variants, device, dtype, x0, settings) -> tuple:
     """In a worker process: (x0, SolveResult, wall s) of `variants`, on the CPU."""
+    # a chunk is solved as given: the chains, if any, are the caller's (solve_in_processes)
     sol = solve_variants(variants, device=device, dtype=dtype, x0=x0, settings=settings,
-                         workers=1)
+                         workers=1, continuation=False)
     return sol.x0.cpu(), sol.result, sol.wall_time
 
 
@@ -357,7 +379,8 @@ def _joined_solution(P: GaitProblem, variants, parts: list, t0: float, extra: di
 def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dtype=None,
                        x0: torch.Tensor | None = None, settings: SolverSettings | None = None,
                        threads: int | None = None, on_chunk=None,
-                       chains: list[list[int]] | None = None) -> Solution:
+                       chains: list[list[int]] | None = None,
+                       starts: dict | None = None) -> Solution:
     """The batch's variants solved by `workers` CPU processes side by side.
 
     The batch is cut into contiguous chunks (`_chunks`); each worker solves one chunk after
@@ -379,7 +402,8 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     chains (`solve_chains`, which documents them; x0 is then not given): the workers solve
     one variant at a time instead of chunks, each chain's first variant at the start and
     each later one as soon as its predecessor has ended, from that predecessor's solution
-    (the last converged one of its chain, or the guess).
+    (the last converged one of its chain, else the guess or solver.warm_start), a first
+    variant named in starts from its entry there.
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -409,7 +433,9 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     workers = min(workers, len(chunks))
     nxt = {} if chains is None else {a: b for c in chains for a, b in zip(c[:-1], c[1:], strict=True)}
     last = {}           # chains: variant -> (index, x (1, n)) its chain's last converged
-    extra = {c[0]: {"started_from": _origin(base)} for c in chains or []}
+    starts = starts or {}
+    extra = {c[0]: {"started_from": starts[c[0]][1] if c[0] in starts else _origin(base)}
+             for c in chains or []}
     threads = threads or max(1, torch.get_num_threads() // workers)
     parts = []
     # a ProcessPoolExecutor, not a multiprocessing.Pool: a worker that dies (killed by the
@@ -425,7 +451,11 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
 
         pending = {}
         for idx in chunks:
-            submit(idx, None if x0 is None else x0[idx].cpu())
+            if chains is not None:
+                first = starts.get(idx[0])
+                submit(idx, None if first is None else first[0][None].cpu())
+            else:
+                submit(idx, None if x0 is None else x0[idx].cpu())
         while pending:
             fut = next(as_completed(pending))
             idx = pending.pop(fut)

@@ -161,19 +161,53 @@ def _done(out_dir: Path, name: str) -> dict | None:
     return s if s.get("status") == "converged" else None
 
 
-def _solve_batch_by_parts(cfg, batch, k, n_batches, rows, out_dir, args, tqdm):
+def _chains_to_solve(cfg, variants, todo, out_dir):
+    """solver.continuation for a run that skips the variants already converged in out_dir:
+    the chains over todo (indices into it) and, for a chain that follows a converged
+    variant on disk, its start from that variant's results.npz. A converged variant splits
+    its chain: the ones after it start from it, as in a run that solved it just now."""
+    from .api import build_problem, continuation_chains, warm_start_x
+
+    at = {v.name: i for i, v in enumerate(todo)}
+    chains, starts = [], {}
+    for chain in continuation_chains(variants, cfg.solver.continuation):
+        seg, before = [], None
+        for b in chain:
+            v = variants[b]
+            if v.name in at:
+                if not seg and before is not None:
+                    x = warm_start_x(build_problem([v]), out_dir / before / "results.npz")
+                    starts[at[v.name]] = (x[0], before)
+                seg.append(at[v.name])
+            else:
+                if seg:
+                    chains.append(seg)
+                seg, before = [], v.name
+        if seg:
+            chains.append(seg)
+    return chains, starts
+
+
+def _solve_batch_by_parts(cfg, batch, k, n_batches, rows, out_dir, args, tqdm, variants):
     """One batch on cfg.run.workers processes (`api.solve_in_processes`), or along the
-    chains of solver.continuation (`api.solve_chains`): each variant is written as the
-    part of the batch that holds it ends, so an interrupt keeps it. Returns an exit code
-    on error, else None."""
-    from .api import solve_variants
+    chains of solver.continuation (`api.solve_chains`, the chains and their starts from
+    `_chains_to_solve`): each variant is written as the part of the batch that holds it
+    ends, so an interrupt keeps it. Returns an exit code on error, else None."""
+    from .api import solve_chains, solve_variants
     from .model import ModelError
 
-    how = (f"chains along {cfg.solver.continuation}" if cfg.solver.continuation is not None
-           else "")
-    if cfg.run.workers > 1:
-        how = f"{how}, {cfg.run.workers} workers" if how else f"{cfg.run.workers} workers"
-    bar = tqdm(total=len(batch), desc=f"batch {k + 1}/{n_batches} ({how})",
+    try:
+        chains = starts = None
+        if cfg.solver.continuation is not None:
+            chains, starts = _chains_to_solve(cfg, variants, batch, out_dir)
+    except (ModelError, ValueError) as e:
+        return _err(str(e))
+    parts = []
+    if chains is not None:
+        parts.append(f"{len(chains)} chain(s) along {cfg.solver.continuation}")
+    if cfg.run.workers > 1 and (chains is None or len(chains) > 1):
+        parts.append(f"{cfg.run.workers} workers")
+    bar = tqdm(total=len(batch), desc=f"batch {k + 1}/{n_batches} ({', '.join(parts)})",
                unit="variant", file=sys.stderr, dynamic_ncols=True) if tqdm else None
     n_conv = [0]
 
@@ -183,8 +217,8 @@ def _solve_batch_by_parts(cfg, batch, k, n_batches, rows, out_dir, args, tqdm):
                                                       audit=args.audit)
             n_conv[0] += row["status"] == "converged"
         if bar is not None:
+            bar.set_postfix(converged=n_conv[0], refresh=False)
             bar.update(len(idx))
-            bar.set_postfix(converged=n_conv[0], refresh=True)
 
     def progress(e):
         # in this process (a continuation's batches of one variant per chain): the batch
@@ -194,7 +228,10 @@ def _solve_batch_by_parts(cfg, batch, k, n_batches, rows, out_dir, args, tqdm):
                             running=e["running"], worst=_progress_worst(e), refresh=True)
 
     try:
-        solve_variants(batch, on_chunk=on_chunk, progress=progress)
+        if chains is not None:
+            solve_chains(batch, chains, starts=starts, on_chunk=on_chunk, progress=progress)
+        else:
+            solve_variants(batch, on_chunk=on_chunk)
     except (ModelError, ValueError) as e:
         return _err(str(e))
     finally:
@@ -234,9 +271,9 @@ def cmd_solve(args) -> int:
         print(f"{len(rows)} variant(s) already converged in {out_dir}: skipped "
               "(--overwrite solves them again)")
     bs = cfg.run.batch_size
-    # a continuation's chains run through the whole sweep: one batch, whatever its size (the
-    # in-process solve batches one variant of each chain at a time)
-    chained = cfg.solver.continuation is not None and len(todo) > 1
+    # a continuation's chains run through the whole sweep: one batch, whatever its size (in
+    # one process the chains' k-th variants are solved at most run.batch_size at a time)
+    chained = cfg.solver.continuation is not None and len(todo) > 0
     batches = [todo] if chained else [todo[i:i + bs] for i in range(0, len(todo), bs)]
     try:
         from tqdm import tqdm
@@ -244,7 +281,8 @@ def cmd_solve(args) -> int:
         tqdm = None
     for k, batch in enumerate(batches):
         if chained or (cfg.run.workers > 1 and len(batch) > 1):
-            err = _solve_batch_by_parts(cfg, batch, k, len(batches), rows, out_dir, args, tqdm)
+            err = _solve_batch_by_parts(cfg, batch, k, len(batches), rows, out_dir, args, tqdm,
+                                        variants)
             if err is not None:
                 return err
             continue
@@ -312,6 +350,14 @@ def cmd_dataset(args) -> int:
         cfg = load_config(args.config)
         cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
                              workers=args.workers)
+        if cfg.solver.continuation is not None:
+            # a chain would run across shards, which are solved, resumed and fingerprinted
+            # one by one: a dataset's variants each start from the guess
+            print(f"torchgait: note: solver.continuation = {cfg.solver.continuation!r} is not "
+                  f"used by `dataset` (its shards are solved and resumed independently): every "
+                  f"variant starts from the guess; `torchgait solve` solves along chains",
+                  file=sys.stderr)
+            cfg = with_overrides(cfg, continuation="none")
         n_variants = len(expand_variants(cfg))
     except ConfigError as e:
         return _err(str(e))

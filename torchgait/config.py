@@ -960,11 +960,11 @@ def expand_variants(cfg: RunConfig) -> list[Variant]:
 def with_overrides(cfg: RunConfig, *, device=None, dtype=None, batch_size=None, workers=None,
                    continuation=None, source="<command line>") -> RunConfig:
     """cfg with CLI overrides of run.device / run.dtype / run.batch_size / run.workers and
-    solver.continuation ("none": off) (None = keep)."""
+    solver.continuation ("none" or "null": off) (None = keep)."""
     ctx = _Ctx(source, None)
     if continuation is not None:
-        axis = None if continuation == "none" else _opt_str(ctx, "solver.continuation",
-                                                             continuation)
+        axis = None if continuation in ("none", "null") else _opt_str(
+            ctx, "solver.continuation", continuation)
         _check_continuation(ctx, axis, cfg.sweep)
         cfg = replace(cfg, solver=replace(cfg.solver, continuation=axis))
     given = {"device": device, "dtype": dtype, "batch_size": batch_size, "workers": workers}

@@ -310,7 +310,9 @@ def solve_shard(shard: int, variants: list, shard_dir, *, progress=None,
     t0 = time.perf_counter()
     entries = []
     try:
-        sol = solve_variants(variants, progress=progress, workers=workers)
+        # solver.continuation is not for shards: a chain would run across shards, which
+        # are solved, resumed and fingerprinted one by one
+        sol = solve_variants(variants, progress=progress, workers=workers, continuation=False)
     except ModelError:
         raise
     except Exception as e:  # noqa: BLE001 - recorded as data, status "error"
