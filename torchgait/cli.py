@@ -350,14 +350,6 @@ def cmd_dataset(args) -> int:
         cfg = load_config(args.config)
         cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
                              workers=args.workers)
-        if cfg.solver.continuation is not None:
-            # a chain would run across shards, which are solved, resumed and fingerprinted
-            # one by one: a dataset's variants each start from the guess
-            print(f"torchgait: note: solver.continuation = {cfg.solver.continuation!r} is not "
-                  f"used by `dataset` (its shards are solved and resumed independently): every "
-                  f"variant starts from the guess; `torchgait solve` solves along chains",
-                  file=sys.stderr)
-            cfg = with_overrides(cfg, continuation="none")
         n_variants = len(expand_variants(cfg))
     except ConfigError as e:
         return _err(str(e))

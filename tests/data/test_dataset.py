@@ -216,3 +216,32 @@ def test_bad_input_exits_2_naming_the_key(tmp_path, capsys, text, needle):
     err = capsys.readouterr().err
     assert code == EXIT_USAGE and needle in err and "Traceback" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_with_a_continuation_each_shard_holds_whole_chains(tmp_path):
+    """_plan_batches: chains along the slope (one per stature) packed whole into shards of
+    at most batch_size variants, a chain longer than that alone; the dataset's index says
+    where each variant started (the guess here: nothing converges in these budgets)."""
+    from torchgait.config import expand_variants, load_config
+
+    from .conftest import TINY
+
+    text = (TINY.replace("BATCH", "4").replace("solver: {", "solver: {continuation: slope, ")
+            .replace("sweep: {slope: [0.0, 0.05, 0.1], stature: [1.7]}",
+                     "sweep: {slope: [0.0, 0.1], stature: [1.6, 1.7, 1.8]}"))
+    (tmp_path / "c.yaml").write_text(text)
+    cfg = load_config(tmp_path / "c.yaml")
+    variants = expand_variants(cfg)          # (slope, stature), stature fastest
+    plan = D._plan_batches(variants, 4, 7, "slope")
+    names = [[v.name for v in b] for _, b in plan]
+    by = {v.name: v.params for v in variants}
+    assert [i for i, _ in plan] == [7, 8] and [len(b) for b in names] == [4, 2]
+    for b in names:                          # whole chains: both slopes of each stature
+        st = [by[n]["stature"] for n in b]
+        assert all(st.count(x) == 2 for x in st)
+    assert [len(b) for _, b in D._plan_batches(variants, 1, 0, "slope")] == [2, 2, 2]
+    assert [len(b) for _, b in D._plan_batches(variants, 4, 0, None)] == [4, 2]
+    report = D.build_dataset(cfg, tmp_path / "ds")
+    assert report.n_variants == 6
+    with open_dataset(tmp_path / "ds") as ds:
+        assert {r["started_from"] for r in ds.index} == {"initial guess"}

@@ -264,6 +264,8 @@ def index_row(summary: dict, metrics: dict, shard: int) -> dict:
                outer_iterations=summary["outer_iterations"],
                wall_time_batch_s=summary["wall_time_batch"], batch_size=summary["batch_size"],
                shard=shard, error="")
+    if "started_from" in summary:       # solver.continuation
+        row["started_from"] = summary["started_from"]
     return row
 
 
@@ -310,9 +312,9 @@ def solve_shard(shard: int, variants: list, shard_dir, *, progress=None,
     t0 = time.perf_counter()
     entries = []
     try:
-        # solver.continuation is not for shards: a chain would run across shards, which
-        # are solved, resumed and fingerprinted one by one
-        sol = solve_variants(variants, progress=progress, workers=workers, continuation=False)
+        # with solver.continuation the shard holds whole chains (`_plan_batches`), solved
+        # along them as `torchgait solve` does
+        sol = solve_variants(variants, progress=progress, workers=workers)
     except ModelError:
         raise
     except Exception as e:  # noqa: BLE001 - recorded as data, status "error"
@@ -460,9 +462,28 @@ def _scan_dataset(out_dir: Path, h: str) -> dict[str, _Source]:
     return {r["name"]: _Source(path, r) for r in rows}
 
 
-def _plan_batches(todo: list, batch_size: int, first_id: int) -> list[tuple[int, list]]:
-    return [(first_id + k, todo[i:i + batch_size])
-            for k, i in enumerate(range(0, len(todo), batch_size))]
+def _plan_batches(todo: list, batch_size: int, first_id: int,
+                  continuation: str | None = None) -> list[tuple[int, list]]:
+    """The shards to solve: [(shard id, variants)], batch_size variants each (the last may
+    hold fewer). With a continuation axis each shard holds whole chains of it
+    (`api.continuation_chains` over todo), as many as fit in batch_size, a chain longer than
+    that alone: a chain never runs across shards, so each shard is solved and resumed on
+    its own, and what a variant starts from does not depend on batch_size. (A shard ends
+    whole or not at all, so the variants left to solve are whole chains.)"""
+    if continuation is None:
+        return [(first_id + k, todo[i:i + batch_size])
+                for k, i in enumerate(range(0, len(todo), batch_size))]
+    from ..api import continuation_chains
+
+    shards, cur = [], []
+    for chain in continuation_chains(todo, continuation):
+        if cur and len(cur) + len(chain) > batch_size:
+            shards.append(cur)
+            cur = []
+        cur = cur + [todo[b] for b in chain]
+    if cur:
+        shards.append(cur)
+    return [(first_id + k, batch) for k, batch in enumerate(shards)]
 
 
 def run_local(batches, shard_dir: Path, *, on_done: Callable, progress=None, **_):
@@ -519,7 +540,7 @@ def build_dataset(cfg, out_dir, *, backend: str | None = None, overwrite: bool =
         names = {v.name for v in variants}
         todo = [v for v in variants if v.name not in sources]
         n_skipped = len(variants) - len(todo)
-        batches = _plan_batches(todo, cfg.run.batch_size, next_id)
+        batches = _plan_batches(todo, cfg.run.batch_size, next_id, cfg.solver.continuation)
         if on_plan is not None:
             on_plan(n_skipped, len(todo))
         if batches:
