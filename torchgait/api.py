@@ -301,17 +301,22 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
         for lo in range(0, len(live), width):
             group = live[lo:lo + width]
             idx = [chains[ci][k] for ci in group]
-            x0 = _starts(P.select(idx), base)
-            for j, (ci, b) in enumerate(zip(group, idx, strict=True)):
+            rows = []                   # (1, n) starts, in idx's order
+            cold = [b for ci, b in zip(group, idx, strict=True)
+                    if last[ci] is None and b not in starts]
+            guess = dict(zip(cold, _starts(P.select(cold), base), strict=True)) if cold else {}
+            for ci, b in zip(group, idx, strict=True):
                 if last[ci] is not None:
                     a, xa = last[ci]
-                    x0[j] = transfer_x(P.select([a]), xa, P.select([b]))[0]
+                    rows.append(transfer_x(P.select([a]), xa, P.select([b])))
                     extra[b] = {"started_from": variants[a].name}
                 elif b in starts:
-                    x0[j] = starts[b][0].to(x0)
+                    rows.append(starts[b][0].to(P.skel.device, P.skel.dtype)[None])
                     extra[b] = {"started_from": starts[b][1]}
                 else:
+                    rows.append(guess[b][None])
                     extra[b] = {"started_from": _origin(base)}
+            x0 = torch.cat(rows)
             step = None if progress is None else (
                 lambda e, k=k: progress({**e, "phase": f"link {k + 1}/{K} "
                                          f"{e.get('phase', '')}".rstrip()}))
