@@ -132,8 +132,9 @@ def transfer_x(source: GaitProblem, x: torch.Tensor, target: GaitProblem) -> tor
 
 def continuation_chains(variants: list[Variant], axis: str) -> list[list[int]]:
     """The variants' indices as chains along the sweep axis `axis` (as the sweep writes it):
-    the variants that agree on every other axis, in the order of axis's values (the order
-    `expand_variants` gives, which is the order written). Every variant is in one chain."""
+    the variants that agree on every other axis, in the order given (for `expand_variants`'s
+    list, the order in which the sweep writes axis's values, not sorted). Every variant is
+    in one chain."""
     chains: dict = {}
     for b, v in enumerate(variants):
         if axis not in v.params:

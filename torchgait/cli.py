@@ -221,8 +221,8 @@ def _solve_batch_by_parts(cfg, batch, k, n_batches, rows, out_dir, args, tqdm, v
             bar.update(len(idx))
 
     def progress(e):
-        # in this process (a continuation's batches of one variant per chain): the batch
-        # being solved, between the variants' ends
+        # in this process (a continuation's batches of the chains' k-th variants): the
+        # batch being solved, between the variants' ends
         if bar is not None:
             bar.set_postfix(converged=n_conv[0], at=f"{e.get('phase', '')} it {e['iteration']}",
                             running=e["running"], worst=_progress_worst(e), refresh=True)

@@ -223,9 +223,9 @@ class SolverSection:
 
     warm_start: resolved path of an earlier results.npz, or None.
     continuation: a sweep axis as the sweep writes it (e.g. "slope"), or None: the variants
-        that differ only along it form a chain in the order of its values, and each starts
-        from its predecessor's solution (`api.solve_chains`). Both are the API's, not the
-        solver's.
+        that differ only along it form a chain in the order the sweep writes its values,
+        and each starts from its predecessor's solution (`api.solve_chains`). Both are the
+        API's, not the solver's.
     """
 
     method: str = "al"
