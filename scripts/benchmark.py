@@ -43,6 +43,7 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
+_COLD = "initial guess"     # started_from of a variant solved from the guess (api._origin)
 
 
 # ----------------------------------------------------------------------------- problems
@@ -231,7 +232,7 @@ def peer_solve(name, variants, max_iter, max_time, chained=False):
             started = last[2]
         else:
             x0 = initial_guess(P)[0].numpy()
-            started = "initial guess"
+            started = _COLD
         with PeakRSS(torch.device("cpu")) as mem:
             nlp = GaitNLP(P)
             t_setup = time.perf_counter() - t0
@@ -303,8 +304,8 @@ def peer_per_gait(runs: list[dict], cold_share: float | None) -> float:
     started_from, cold_share the share of torchgait's variants that start from the guess,
     chains / B), cold_share x the mean of the runs from the guess + the rest x the mean of
     those from a neighbour, so that the peer's mix of cold and warm starts is torchgait's."""
-    cold = [r["wall_s"] for r in runs if r.get("started_from", "initial guess") == "initial guess"]
-    warm = [r["wall_s"] for r in runs if r.get("started_from", "initial guess") != "initial guess"]
+    cold = [r["wall_s"] for r in runs if r.get("started_from", _COLD) == _COLD]
+    warm = [r["wall_s"] for r in runs if r.get("started_from", _COLD) != _COLD]
     if cold_share is None or not cold or not warm:
         return statistics.fmean(r["wall_s"] for r in runs)
     return cold_share * statistics.fmean(cold) + (1 - cold_share) * statistics.fmean(warm)
@@ -396,7 +397,7 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
                     cells += ["not run", "n/a"]  # refused the problem: no time to compare
                     continue
                 st = r.get("started_from")      # this row's own share of cold starts
-                share = (sum(x == "initial guess" for x in st) / len(st) if st
+                share = (sum(x == _COLD for x in st) / len(st) if st
                          else info.get("peer_cold_share"))
                 pg = peer_per_gait(p["runs"], share)
                 cells += [f"{pg:.1f}", f"{r['per_gait_s'] / pg:.3f}"]
@@ -587,7 +588,7 @@ def main(argv=None) -> int:
     peer_B = max(args.batches)
     pvs = variants("sweep", peer_B)
     chains = None
-    if args.continuation and not args.tiny:
+    if args.continuation:
         from torchgait.api import continuation_chains
 
         # the peers follow the first chain, as far as --peer-variants goes
