@@ -144,11 +144,13 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
-def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1):
+def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1,
+                    descent_target=None):
     """One batched solve from the initial guess, or along chains where the variants' configs
     set solver.continuation (torchgait.api.solve_chains); returns a dict of its measurements.
     workers > 1: the batch on that many CPU processes (torchgait.api.solve_in_processes;
-    the wall time includes starting them)."""
+    the wall time includes starting them). descent_target: solver.descent_target (None: the
+    config's)."""
     from torchgait.api import (
         build_problem,
         continuation_chains,
@@ -163,6 +165,8 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1):
     s = solver_settings(variants[0].config)
     s = replace(s, max_evals=min(s.max_evals, max_evals) if max_evals else s.max_evals,
                 max_iter=min(s.max_iter, max_iter) if max_iter else s.max_iter)
+    if descent_target is not None:
+        s = replace(s, descent_target=descent_target)
     axis = variants[0].config.solver.continuation
     started = None
     if axis is not None and len(variants) > 1:
@@ -192,7 +196,8 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1):
                 cost_median=_med(res.cost), costs=res.cost.tolist(),
                 variants=[v.name for v in variants],
                 peak_mib=mem.peak_mib, workers=workers if len(variants) > 1 else 1,
-                settings=dict(inner=s.inner, max_evals=s.max_evals, max_iter=s.max_iter),
+                settings=dict(inner=s.inner, max_evals=s.max_evals, max_iter=s.max_iter,
+                              descent_target=s.descent_target),
                 **({} if started is None else dict(continuation=axis, started_from=started)))
 
 
@@ -339,7 +344,10 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
          + (f" The sweep batches were solved along chains of `{info['continuation']}` "
             "(solver.continuation): the variants that differ only in it, in its order, each "
             "from the solution of its predecessor (the first from the guess)."
-            if info.get("continuation") else ""), "",
+            if info.get("continuation") else "")
+         + (f" torchgait's descent phase stopped each variant at its first cost at or below "
+            f"{info['descent_target']:g} (solver.descent_target; the peers' stop is their own)."
+            if info.get("descent_target") else ""), "",
          "## torchgait, batched", "",
          "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
          "evaluations (median / max) | worst viol. (median / max) | conv. | cost | peak MiB "
@@ -511,6 +519,9 @@ def main(argv=None) -> int:
                     help="solve the sweep batches along chains of this axis, each variant "
                          "from its solved neighbour (solver.continuation), and the peers "
                          "along the first chain likewise ('': every variant from the guess)")
+    ap.add_argument("--descent-target", type=float, default=None,
+                    help="torchgait's solver.descent_target: the descent phase stops a variant "
+                         "at a cost at or below this (default: the config's)")
     ap.add_argument("--tiny", action="store_true", help="a one-step problem (smoke test)")
     ap.add_argument("--config", default=str(ROOT / "configs" / "level.yaml"))
     ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
@@ -530,6 +541,10 @@ def main(argv=None) -> int:
     if args.continuation and args.tiny:
         ap.error("--continuation with --tiny: the tiny problem's variants are not a sweep of "
                  "slopes and statures")
+    if args.descent_target is not None and not (math.isfinite(args.descent_target)
+                                                and args.descent_target >= 0):
+        ap.error(f"--descent-target {args.descent_target!r}: allowed a finite number >= 0 "
+                 "(0: no target)")
     if args.peers == ["none"]:
         args.peers = []
     for d in args.dtype:
@@ -571,7 +586,7 @@ def main(argv=None) -> int:
             n_rep = args.repeats_large if B >= args.large_batch else args.repeats
             for k in range(n_rep):
                 runs.append(torchgait_solve(vs, _DTYPES[dn], device, args.max_evals, args.max_iter,
-                                            args.workers))
+                                            args.workers, args.descent_target))
                 r = runs[-1]
                 print(f"torchgait {problem} {dn} B={B:3d} repeat {k}: {r['wall_s']:7.1f} s "
                       f"({r['per_gait_s']:6.2f} s/gait), converged {r['converged']}/{B}, "
@@ -622,7 +637,7 @@ def main(argv=None) -> int:
                        f"kinematic_phase={base.solver.kinematic_phase}",
                 peer_variants=len(pvs), peer_B=peer_B, peer_max_iter=args.peer_max_iter,
                 peer_max_time=args.peer_max_time, total_s=time.perf_counter() - t_all,
-                continuation=args.continuation or None,
+                continuation=args.continuation or None, descent_target=args.descent_target,
                 peer_cold_share=None if chains is None else len(chains) / peer_B,
                 defaults=dict(vars(SolverSettings())), pattern_cache=pattern_cache,
                 **_versions(),

@@ -187,6 +187,59 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase(monkeypatch):
     assert int(late.iterations[0]) > int(off.iterations[0])
 
 
+def test_descent_target_stops_the_descent_where_the_cost_reaches_it(monkeypatch):
+    """solver.descent_target: a variant stops descending at its first kept cycle whose cost
+    is at or below the target, so its motion is that cycle's (the default run's path up to
+    there, with fewer iterations); a target above the feasible motion's cost takes no
+    cycle and no full phase (the motion is the feasibility phase's)."""
+    import importlib
+    from dataclasses import replace
+
+    from torchgait.api import solve_phases
+    from torchgait.gait.problem import ProblemSettings
+    from torchgait.model import load_skeleton
+    from torchgait.solve.penalty import SolverSettings
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    P = _small_problem(load_skeleton(),
+                      settings=ProblemSettings(segments_per_stage=3, samples_per_segment=1))
+    x0 = initial_guess(P)
+    calls = []
+    lm = gn.solve_batch_lm
+
+    def traced(problem, x, settings, progress=None):
+        res = lm(problem, x, settings, progress)
+        calls.append((settings.feasible_stop, res))
+        return res
+
+    monkeypatch.setattr(gn, "solve_batch_lm", traced)
+    full = solve_phases(P, x0, SolverSettings())
+    feas = calls[0][1]
+    cycles = [r for stop, r in calls if stop]
+    kept = []
+    with torch.no_grad():
+        best = float(P.weighted_cost(P.evaluate(feas.x)))
+    for r in cycles:
+        if r.status[0] == "converged" and float(r.cost[0]) < best:
+            best = float(r.cost[0])
+            kept.append(r)
+    assert len(kept) >= 2, "the default descent kept fewer than two cycles"
+    first = kept[0]
+    calls.clear()
+    stopped = solve_phases(P, x0, SolverSettings(descent_target=float(first.cost[0])))
+    assert torch.equal(stopped.x, first.x) and stopped.status == ["converged"]
+    assert float(stopped.cost[0]) == float(first.cost[0]) > float(full.cost[0])
+    assert int(stopped.iterations[0]) < int(full.iterations[0])
+    calls.clear()
+    none = solve_phases(P, x0, SolverSettings(descent_target=1e9))
+    assert not any(stop for stop, _ in calls), "a cycle ran with the target met"
+    assert len(calls) == 1                                  # no full phase either
+    assert torch.equal(none.x, calls[0][1].x) and none.status == ["converged"]
+    assert int(none.iterations[0]) == int(calls[0][1].iterations[0])
+    with pytest.raises(ValueError, match="descent_target = -1.0: must be a finite number >= 0"):
+        replace(SolverSettings(), descent_target=-1.0)
+
+
 def test_cost_utp_top_reaches_the_problem():
     """cost.utp_top picks the frames of Eq. 27's upper point; the default is the paper's."""
     cfg = config_from_dict({"plan": {"n_steps": 1}, "discretization": {"segments_per_stage": 1}})

@@ -21,9 +21,11 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
                        "--max-iter", "2", "--dtype", "float64", "--problems", "sweep",
                        "--peers", "slsqp,nosuchpeer", "--peer-variants", "1",
                        "--peer-max-iter", "2", "--peer-max-time", "20", "--threads", "1",
-                       "--out", str(out)]) == 0
+                       "--descent-target", "1e-3", "--out", str(out)]) == 0
     data = json.loads(out.with_suffix(".json").read_text())
     assert data["complete"] is True
+    # the descent target reaches every solve, and the report says so
+    assert all(r["settings"]["descent_target"] == 1e-3 for r in data["rows"])
     assert [(r["problem"], r["B"]) for r in data["rows"]] == [("sweep", 1), ("sweep", 2)]
     assert all(r["wall_s"] > 0 and 0 <= r["converged"] <= r["B"] for r in data["rows"])
     # each row names its variants and their costs (the peers' rows carry theirs)
@@ -35,6 +37,7 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     assert "| sweep | float64 | 2 |" in text
     assert "nosuchpeer**: not run" in text
     assert "ratio torchgait/slsqp" in text
+    assert "at or below 0.001 (solver.descent_target" in text
     assert "| conv. | cost | peak MiB |" in text and "| cost (median) |" in text
     assert data["info"]["threads"] == 1
     # the tests' own pattern cache (tests/conftest.py), named in the report
@@ -61,6 +64,13 @@ def test_benchmark_refuses_an_out_it_cannot_write_before_solving(bench, tmp_path
         assert e.value.code == 2
         err = capsys.readouterr().err
         assert "--out" in err and why in err
+
+
+def test_benchmark_refuses_a_negative_descent_target(bench, capsys):
+    with pytest.raises(SystemExit) as e:
+        bench.main(["--tiny", "--batches", "1", "--peers", "none", "--descent-target", "-1"])
+    assert e.value.code == 2
+    assert "--descent-target -1.0: allowed a finite number >= 0" in capsys.readouterr().err
 
 
 def test_an_interrupted_benchmark_keeps_the_cases_it_finished(bench, tmp_path, monkeypatch):

@@ -621,7 +621,7 @@ def test_every_solver_key_reaches_the_solver_with_the_solver_default(tmp_path):
         assert getattr(default, k) == getattr(SolverSettings(), k), k
     changed = {"descent_cycles": 3, "descent_rtol": 0.2, "descent_rho": 100.0,
                "descent_mu": 1.0e-4, "descent_restore_iter": 9,
-               "descent_restore_cost_scale": 0.1}
+               "descent_restore_cost_scale": 0.1, "descent_target": 1.0e-6}
     body = "".join(f"  {k}: {v}\n" for k, v in changed.items())
     got = solver_settings(load_config(_write(tmp_path, "solver:\n" + body)))
     for k, v in changed.items():
@@ -633,3 +633,5 @@ def test_descent_keys_are_validated(tmp_path):
         load_config(_write(tmp_path, "solver: {descent_cycles: -1}\n"))
     with pytest.raises(ConfigError, match="solver.descent_rtol"):
         load_config(_write(tmp_path, "solver: {descent_rtol: 0}\n"))
+    with pytest.raises(ConfigError, match=r"solver.descent_target = -1: must be a number >= 0"):
+        load_config(_write(tmp_path, "solver: {descent_target: -1}\n"))

@@ -616,7 +616,9 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
     at its first iterate within every tolerance); the result is kept when it meets every
     tolerance at a lower cost. Nothing is lost: a variant's motion only ever changes to a
     feasible one of lower cost, and it stays `converged`. The cycles' iterations and
-    evaluations (the step counts one of each) are added to the variant's.
+    evaluations (the step counts one of each) are added to the variant's. A variant at or
+    below settings.descent_target stops (or does not start): its path is the one without
+    the target, cut there.
     """
     from .solve.gauss_newton import cost_tangent_steps
 
@@ -625,9 +627,14 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
     B = P.B
     cost = res.cost.clone()         # every phase before leaves res.cost at res.x
     kept = torch.zeros(B, dtype=torch.bool)
-    # a variant whose cost is already 0 has nothing to gain
+    # a variant whose cost is already 0, or at solver.descent_target, has nothing to gain;
+    # one at its target counts as kept (its cost has been seen: it needs no full phase)
+    target = s.descent_target
     todo = torch.tensor([st == "converged" and float(c) > 0
                          for st, c in zip(res.status, cost, strict=True)], dtype=torch.bool)
+    met = todo & (cost.cpu() <= target)
+    kept |= met
+    todo &= ~met
     if not bool(todo.any()):
         return kept
     alpha = torch.ones(B, dtype=res.x.dtype)
@@ -664,7 +671,7 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
                 changed = kept[b] = True
                 alpha[b] = min(1.0, 2 * float(alpha[b]))
                 misses[b] = 0
-                if cb - cn < s.descent_rtol * cb or cn <= 0:
+                if cb - cn < s.descent_rtol * cb or cn <= target:
                     todo[b] = False
             else:
                 alpha[b] = alpha[b] / 4

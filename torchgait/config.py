@@ -19,7 +19,8 @@ dataclass field below. Sections and what they hold:
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
                     lm_damping_update (gain | fixed),
                     lm_geodesic (>= 0, 0 off), lm_reuse (0 <= . < 1, 0 off), phases,
-                    descent_* (the descent phase; descent_cycles 0 turns it off), penalty
+                    descent_* (the descent phase; descent_cycles 0 turns it off;
+                    descent_target, a cost at which it stops, 0 off), penalty
                     schedule, cost_scale, budgets, warm_start, continuation (a
                     sweep axis along which each variant starts from its solved
                     neighbour; null: every variant from the guess)
@@ -248,6 +249,7 @@ class SolverSection:
     descent_mu: float = 1.0e-6
     descent_restore_iter: int = 60
     descent_restore_cost_scale: float = 1.0
+    descent_target: float = 0.0
     rho_init: float = 10.0
     rho_growth: float = 4.0
     rho_max: float = 1.0e9
@@ -602,6 +604,7 @@ _SCHEMA: dict[str, Any] = {
         "descent_mu": _POSITIVE,
         "descent_restore_iter": _int(1),
         "descent_restore_cost_scale": _POSITIVE,
+        "descent_target": _num(ge=0),
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),
         "rho_max": _POSITIVE,

@@ -113,6 +113,17 @@ class SolverSettings:
         variants that the feasibility phase left short of tolerance, and for those that
         keep no descent cycle (their cost has not been seen otherwise). The restoration's
         budget is ten times larger with the L-BFGS inner solver.
+    descent_target: a cost at or below which a variant's descent phase stops (the cost
+        `GaitProblem.weighted_cost` gives, the one summary.json reports): a variant whose
+        feasible motion already costs that little takes no cycle, and one that gets there
+        takes no more; 0 (the default) stops only as descent_rtol, descent_cycles and the
+        misses say. On the UTP cost alone a cost C is a mean squared sideways offset of the
+        trunk line's top of C / T (T the walk's total time): 1e-6 on a 6.4 s walk is 0.4 mm
+        RMS on a 0.35 m trunk line, a tilt of about 0.07 deg. A kept cycle lowers the cost
+        by a factor of 1.2 to 7 (the level walk: 3.5e-5 to 8.4e-7 in five kept cycles of
+        eight) with no sign of an end (IPOPT reaches 1e-12 on the same problems), so
+        without a target the cycle budget decides where it stops; a sweep or a dataset
+        that needs near-upright gaits, not the last digits, can say so here.
     feasible_stop: a variant stops at its first iterate that meets every tolerance even
         when the problem has a cost (the descent phase's feasibility solves); without a cost
         it always does.
@@ -155,6 +166,7 @@ class SolverSettings:
     descent_mu: float = 1e-6
     descent_restore_iter: int = 60
     descent_restore_cost_scale: float = 1.0
+    descent_target: float = 0.0
     feasible_stop: bool = False
 
     def __post_init__(self):
@@ -181,6 +193,9 @@ class SolverSettings:
         for k in ("descent_rtol", "descent_rho", "descent_mu", "descent_restore_cost_scale"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"{k} = {getattr(self, k)!r}: must be > 0")
+        if not (math.isfinite(self.descent_target) and self.descent_target >= 0):
+            raise ValueError(f"descent_target = {self.descent_target!r}: must be a finite "
+                             "number >= 0 (0: off)")
         if not self.lm_geodesic >= 0:
             raise ValueError(f"lm_geodesic = {self.lm_geodesic!r}: must be >= 0 (0: off)")
         if not 0 <= self.lm_reuse < 1:
