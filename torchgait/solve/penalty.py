@@ -119,11 +119,14 @@ class SolverSettings:
         takes no more; 0 (the default) stops only as descent_rtol, descent_cycles and the
         misses say. On the UTP cost alone a cost C is a mean squared sideways offset of the
         trunk line's top of C / T (T the walk's total time): 1e-6 on a 6.4 s walk is 0.4 mm
-        RMS on a 0.35 m trunk line, a tilt of about 0.07 deg. A kept cycle lowers the cost
-        by a factor of 1.2 to 7 (the level walk: 3.5e-5 to 8.4e-7 in five kept cycles of
-        eight) with no sign of an end (IPOPT reaches 1e-12 on the same problems), so
-        without a target the cycle budget decides where it stops; a sweep or a dataset
-        that needs near-upright gaits, not the last digits, can say so here.
+        RMS on the paper model's 0.171 m line (pelvis to spine3), a tilt of 0.13 deg RMS.
+        A kept cycle lowers the cost by a factor of 1.2 to 7, with no sign of an end (IPOPT
+        reaches 1e-12 on the same problems), so without a target the cycle budget decides
+        where the descent stops, and its last cycles may all miss: the level walk keeps five
+        of its eight (3.5e-5 to 8.4e-7), and with a target of 1e-6 it ends at the same
+        motion in 53 iterations instead of 63. A sweep or a dataset that needs near-upright
+        gaits, not the last digits, can say so here (docs/benchmark_notes.md has a B = 64
+        sweep with and without it).
     feasible_stop: a variant stops at its first iterate that meets every tolerance even
         when the problem has a cost (the descent phase's feasibility solves); without a cost
         it always does.
