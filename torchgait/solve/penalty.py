@@ -114,7 +114,8 @@ class SolverSettings:
         keep no descent cycle (their cost has not been seen otherwise). The restoration's
         budget is ten times larger with the L-BFGS inner solver.
     descent_target: a cost at or below which a variant's descent phase stops (the cost
-        `GaitProblem.weighted_cost` gives, the one summary.json reports): a variant whose
+        `GaitProblem.weighted_cost` gives: summary.json's `cost_weighted`, which is its
+        `cost`, the UTP term, under the default weights): a variant whose
         feasible motion already costs that little takes no cycle, and one that gets there
         takes no more; 0 (the default) stops only as descent_rtol, descent_cycles and the
         misses say. On the UTP cost alone a cost C is a mean squared sideways offset of the
