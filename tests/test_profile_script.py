@@ -40,6 +40,7 @@ def test_solve_timing_mode_splits_the_wall_time_by_piece_and_phase(load_script, 
         torch.set_num_threads(threads)
     assert out["wall_s"] > 0
     assert out["pieces"]["jacobian (pattern included)"]["calls"] >= 1
+    assert out["pieces"]["  of it: cholesky"]["calls"] >= 1     # the LM's factorisations
     ph = out["phases"]
     assert "feasibility" in ph
     # one variant: each of its LM iterations is reported once, in its phase (the descent

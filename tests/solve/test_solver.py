@@ -174,16 +174,18 @@ def test_lm_in_float32_factorises_in_float64_and_reaches_the_tolerances(skel, mo
     P = small_problem(skel.to(dtype=torch.float32), slopes=(0.0, 0.15), settings=KIN)
     x0 = initial_guess(P)
     assert x0.dtype == torch.float32
+    from torchgait.solve import gauss_newton as gn
+
     seen = []
-    cholesky_ex = torch.linalg.cholesky_ex
+    factor = gn.damped_cholesky
 
-    def recording(A, *a, **k):
-        seen.append(A.dtype)
-        return cholesky_ex(A, *a, **k)
+    def recording(JtJ, damp):
+        seen.append((JtJ.dtype, damp.dtype))
+        return factor(JtJ, damp)
 
-    monkeypatch.setattr(torch.linalg, "cholesky_ex", recording)
+    monkeypatch.setattr(gn, "damped_cholesky", recording)
     res = solve_batch_lm(P, x0, SolverSettings(max_evals=80, max_inner=10))
-    assert seen and set(seen) == {torch.float64}
+    assert seen and set(seen) == {(torch.float64, torch.float64)}
     assert res.x.dtype == torch.float32 and res.status == ["converged", "converged"]
     v, _, _ = _Merit(P, SolverSettings()).violation_at(res.x, torch.ones(2, dtype=torch.bool))
     assert float(v.max()) <= 1.0
@@ -683,6 +685,47 @@ def test_normal_equations_laid_out_by_the_patterns_order_are_the_same_bits(skel)
         b = _LSQ.weighted_normal(J, w, F, lsq.t_order)
         assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
     assert int(a[0].count_nonzero()) == 0
+
+
+def test_damped_cholesky_is_torchs_factor_bit_for_bit(skel, monkeypatch):
+    """`damped_cholesky` (torch's own LAPACK dpotrf in place on one copy of the matrix):
+    the normal equations the solver forms are symmetric to the bit, and their damped factor
+    and its triangular solves are those of torch.linalg.cholesky_ex(JtJ + diag(damp)) to the
+    bit; a matrix that is not positive definite gives a nonzero info; without the LAPACK
+    routine (or in float32) it is torch.linalg.cholesky_ex of the same matrix."""
+    from torchgait.solve import gauss_newton as gn
+
+    P = small_problem(skel, slopes=(0.1,))
+    x = initial_guess(P)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(1, dtype=torch.bool))
+    F, Js = lsq.sparse_jacobian(P, x, torch.zeros_like(r), torch.full((1,), 10.0,
+                                                                       dtype=x.dtype), False)
+    J, F = gn._wide(Js[0]), F[0].to(torch.float64)
+    g = torch.Generator().manual_seed(5)
+    w = (torch.rand(F.shape, generator=g) < 0.6).to(F.dtype)
+    w[torch.rand(F.shape, generator=g) < 0.1] = -1.0
+    JtJ = _LSQ.weighted_normal(J, w.abs(), F, lsq.t_order)[0]
+    JtJ = JtJ + _LSQ.weighted_normal(J, w, F, lsq.t_order)[0]      # a refresh's +-1 rows
+    assert torch.equal(JtJ, JtJ.mT)
+    damp = 1e-3 * JtJ.diagonal() + 1e-6
+    b = torch.randn(JtJ.shape[0], 3, generator=g, dtype=torch.float64)
+    L0, info0 = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
+    want = gn._cho_solve(b, L0)
+    assert int(info0) == 0
+    if gn._torch_dpotrf() is None:
+        pytest.skip("this torch's CPU library does not export dpotrf")
+    L, info = gn.damped_cholesky(JtJ, damp)
+    assert info == 0 and torch.equal(torch.tril(L), L0)
+    assert torch.equal(gn._cho_solve(b, L), want)
+    _, bad = gn.damped_cholesky(JtJ, damp - 2 * JtJ.diagonal())
+    assert bad != 0
+    monkeypatch.setattr(gn, "_torch_dpotrf", lambda: None)
+    L1, info1 = gn.damped_cholesky(JtJ, damp)
+    assert info1 == 0 and torch.equal(L1, L0)
+    L32, _ = gn.damped_cholesky(JtJ.float(), damp.float())
+    want32 = torch.linalg.cholesky_ex(JtJ.float() + torch.diag(damp.float()))[0]
+    assert torch.equal(L32, want32)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

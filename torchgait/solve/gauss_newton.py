@@ -30,9 +30,13 @@ is the hinge step.
 
 from __future__ import annotations
 
+import ctypes
+import functools
+import sys
 import time
 import warnings
 from dataclasses import replace
+from pathlib import Path
 
 import torch
 
@@ -67,6 +71,73 @@ STORE_PATTERNS = True
 # 1e-6 of the largest, docs/benchmark_notes.md), which float32's 1e-7 cannot resolve. The
 # residuals and the Jacobian stay in the problem's dtype; a float64 problem is unchanged.
 LINEAR_ALGEBRA_DTYPE = torch.float64
+
+
+def damped_cholesky(JtJ: torch.Tensor, damp: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """The lower Cholesky factor L of JtJ + diag(damp) and LAPACK's info (0: positive
+    definite), for `_cho_solve`: JtJ (n, n) symmetric, damp (n,) -> L (n, n), int. On the
+    CPU in float64 the triangle above L's diagonal is left as the factorisation found it,
+    not zeroed; only the triangular solves may read L.
+
+    torch.linalg.cholesky_ex copies its input into column-major order and zeroes the other
+    triangle of the factor afterwards, and JtJ + torch.diag(damp) makes the input with two
+    more passes over n^2 entries (13 MB at the level walk's n = 1282). Here the damped
+    matrix is one copy of JtJ, factorised in place by the dpotrf that torch's CPU library
+    calls itself (`_torch_dpotrf`): a symmetric matrix in row-major order is the same
+    matrix in column-major order, so the factor is torch's to the bit. On the level walk's
+    76 active-set factorisations, alternating 8 times on the 2-core benchmark machine:
+    1.91 s against 2.79 s (medians). JtJ must be symmetric to the bit (dpotrf reads the
+    triangle above the diagonal of the row-major array, torch the one below); it is wherever
+    the solver forms one: J^T diag(w) J with w in {0, 1, -1}, and sums of such. Elsewhere
+    (CUDA, float32, a torch whose library does not export dpotrf),
+    torch.linalg.cholesky_ex of the same matrix.
+    """
+    A = JtJ.clone(memory_format=torch.contiguous_format)
+    A.diagonal().add_(damp)
+    potrf = _torch_dpotrf() if A.device.type == "cpu" and A.dtype == torch.float64 else None
+    if potrf is None:
+        L, info = torch.linalg.cholesky_ex(A)
+        return L, int(info)
+    return A.mT, potrf(A)
+
+
+@functools.cache
+def _torch_dpotrf():
+    """LAPACK's dpotrf from torch's own CPU library (torch.linalg.cholesky_ex's on the CPU,
+    the MKL that torch links statically), as f(A) -> info factorising a contiguous float64
+    (n, n) tensor in place (lower factor, column-major); None where it is not exported or
+    does not give torch's factor on a test matrix."""
+    lib_dir = Path(torch.__file__).parent / "lib"
+    names = ("libtorch_cpu.so", "libtorch_cpu.dylib")
+    if sys.byteorder != "little":
+        return None
+    for name in names:
+        try:
+            f = ctypes.CDLL(str(lib_dir / name)).dpotrf_
+            break
+        except (OSError, AttributeError):
+            continue
+    else:
+        return None
+    f.restype = None
+
+    def potrf(A: torch.Tensor) -> int:
+        # the integers as 64-bit zeros with the value in their low bytes: right for LAPACK's
+        # 32-bit (LP64) and 64-bit (ILP64) interfaces alike on a little-endian machine
+        n = ctypes.c_int64(A.shape[0])
+        info = ctypes.c_int64(0)
+        f(ctypes.c_char_p(b"L"), ctypes.byref(n), ctypes.c_void_p(A.data_ptr()),
+          ctypes.byref(n), ctypes.byref(info))
+        return int(info.value)
+
+    g = torch.Generator().manual_seed(0)
+    X = torch.randn(7, 9, dtype=torch.float64, generator=g)
+    M = X @ X.T + torch.eye(7, dtype=torch.float64)
+    M = 0.5 * (M + M.T)
+    A = M.clone()
+    if potrf(A) != 0 or not torch.equal(torch.tril(A.mT), torch.linalg.cholesky(M)):
+        return None
+    return potrf
 
 
 def _cho_solve(b: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
@@ -501,8 +572,8 @@ class _LSQ:
         if Jcsr is None:
             Jcsr = Js.to_sparse_csr()
         base = always | (F > 0)
-        L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
-        if int(info) != 0:
+        L, info = damped_cholesky(JtJ, damp)
+        if info != 0:
             return torch.zeros_like(g)
         y0 = _cho_solve(g[:, None], L)[:, 0]                # A0^-1 g
         step = -y0
@@ -548,8 +619,8 @@ class _LSQ:
             dJtJ, dg = _LSQ.weighted_normal(Js, piece.to(F.dtype) - base.to(F.dtype), F,
                                             order)
             JtJ, g, base = JtJ + dJtJ, g + dg, piece
-            L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(damp))
-            if int(info) != 0:
+            L, info = damped_cholesky(JtJ, damp)
+            if info != 0:
                 return dx
             y0 = _cho_solve(g[:, None], L)[:, 0]
             step = -y0
@@ -713,8 +784,8 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
             D = damping_scale(JtJ.diagonal()[None], torch.zeros(1, dtype=JtJ.dtype,
                                                                 device=x.device),
                               "geometric")[0]
-            L, info = torch.linalg.cholesky_ex(JtJ + torch.diag(s.descent_mu * D))
-            steps.append(-_cho_solve(g[:, None], L)[:, 0] if int(info) == 0
+            L, info = damped_cholesky(JtJ, s.descent_mu * D)
+            steps.append(-_cho_solve(g[:, None], L)[:, 0] if info == 0
                          else torch.zeros_like(g))
         return torch.stack(steps).to(x.dtype)
 
@@ -745,8 +816,8 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
         lin = torch.where(always | (lin > 0), lin, torch.zeros_like(lin))
         fvv = (2.0 / h ** 2) * (Fh[b] - lin)
         active0 = always | (Fu[b] > 0)
-        L, info = torch.linalg.cholesky_ex(JtJ[b] + torch.diag(damp[b]))
-        if int(info) != 0 or not bool(torch.isfinite(fvv).all()):
+        L, info = damped_cholesky(JtJ[b], damp[b])
+        if info != 0 or not bool(torch.isfinite(fvv).all()):
             continue
         rhs = torch.sparse.mm(Js[b].t(), (fvv * active0)[:, None])
         a = -_cho_solve(rhs, L)[:, 0]
