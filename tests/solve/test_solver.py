@@ -666,17 +666,23 @@ def test_descent_settings_are_validated():
         SolverSettings(descent_restore_iter=0)
 
 
-def test_normal_equations_laid_out_by_the_patterns_order_are_the_same_bits(skel):
-    """weighted_normal with the pattern's column-major order (`_LSQ.t_order`, no sort of
-    J^T's entries) gives what it gives with the sort, bit for bit, for masks and for the
-    +1 / -1 weights of the active-set step's refresh."""
+def _lm_rows(skel):
+    """The LM's helper, the sparse Jacobian J (M, n) and the unclamped rows F (M,) of a
+    one-step walk on the 0.1 incline at its guess."""
     P = small_problem(skel, slopes=(0.1,))
     x = initial_guess(P)
     lsq = _LSQ(P, SolverSettings())
     _, r, _ = lsq.merit.violation_at(x, torch.ones(1, dtype=torch.bool))
     F, Js = lsq.sparse_jacobian(P, x, torch.zeros_like(r), torch.full((1,), 10.0,
                                                                        dtype=x.dtype), False)
-    J, F = Js[0], F[0]
+    return lsq, Js[0], F[0]
+
+
+def test_normal_equations_laid_out_by_the_patterns_order_are_the_same_bits(skel):
+    """weighted_normal with the pattern's column-major order (`_LSQ.t_order`, no sort of
+    J^T's entries) gives what it gives with the sort, bit for bit, for masks and for the
+    +1 / -1 weights of the active-set step's refresh."""
+    lsq, J, F = _lm_rows(skel)
     g = torch.Generator().manual_seed(4)
     for share in (1.0, 0.5, 0.05, 0.0):
         w = (torch.rand(F.shape, generator=g) < share).to(F.dtype)
@@ -695,13 +701,8 @@ def test_damped_cholesky_is_torchs_factor_bit_for_bit(skel, monkeypatch):
     routine (or in float32) it is torch.linalg.cholesky_ex of the same matrix."""
     from torchgait.solve import gauss_newton as gn
 
-    P = small_problem(skel, slopes=(0.1,))
-    x = initial_guess(P)
-    lsq = _LSQ(P, SolverSettings())
-    _, r, _ = lsq.merit.violation_at(x, torch.ones(1, dtype=torch.bool))
-    F, Js = lsq.sparse_jacobian(P, x, torch.zeros_like(r), torch.full((1,), 10.0,
-                                                                       dtype=x.dtype), False)
-    J, F = gn._wide(Js[0]), F[0].to(torch.float64)
+    lsq, J, F = _lm_rows(skel)
+    J, F = gn._wide(J), F.to(torch.float64)
     g = torch.Generator().manual_seed(5)
     w = (torch.rand(F.shape, generator=g) < 0.6).to(F.dtype)
     w[torch.rand(F.shape, generator=g) < 0.1] = -1.0
