@@ -241,6 +241,13 @@ def _starts(P: GaitProblem, base: RunConfig) -> torch.Tensor:
     return initial_guess(P)
 
 
+def _neighbour_start(P: GaitProblem, variants, a: int, xa: torch.Tensor, b: int):
+    """Variant b's start from variant a's solution xa (1, n): (x0 (1, n) in P's dtype,
+    its `extra` entry naming a)."""
+    x = transfer_x(P.select([a]), xa.to(P.skel.device, P.skel.dtype), P.select([b]))
+    return x, {"started_from": variants[a].name}
+
+
 def _origin(base: RunConfig) -> str:
     return "solver.warm_start" if base.solver.warm_start is not None else "initial guess"
 
@@ -308,9 +315,8 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
             guess = dict(zip(cold, _starts(P.select(cold), base), strict=True)) if cold else {}
             for ci, b in zip(group, idx, strict=True):
                 if last[ci] is not None:
-                    a, xa = last[ci]
-                    rows.append(transfer_x(P.select([a]), xa, P.select([b])))
-                    extra[b] = {"started_from": variants[a].name}
+                    x, extra[b] = _neighbour_start(P, variants, *last[ci], b)
+                    rows.append(x)
                 elif b in starts:
                     rows.append(starts[b][0].to(P.skel.device, P.skel.dtype)[None])
                     extra[b] = {"started_from": starts[b][1]}
@@ -490,10 +496,8 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
                     submit([b], None)
                 else:
                     last[b] = good
-                    src = good[0]
-                    extra[b] = {"started_from": variants[src].name}
-                    submit([b], transfer_x(P.select([src]), good[1].to(P.skel.dtype),
-                                           P.select([b])).cpu())
+                    x, extra[b] = _neighbour_start(P, variants, *good, b)
+                    submit([b], x.cpu())
         finished = True
     finally:
         # an error or an interrupt stops the workers at once; their chunks are lost, the
