@@ -272,7 +272,7 @@ def time_solve(config: str) -> dict:
               (gn._LSQ, "_pattern", "  of it: structural pattern", False),
               (gn._LSQ, "masked_normal", "normal equations", True),
               (gn._LSQ, "active_set_step", "active-set steps", True),
-              (gn, "damped_cholesky", "  of it: cholesky", False),
+              (gn._LSQ, "factor", "  of it: cholesky", False),
               (gn._LSQ, "trial", "trial residuals", False)]
     saved = [(obj, name, obj.__dict__[name]) for obj, name, _, _ in pieces]
     try:

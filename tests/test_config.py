@@ -191,6 +191,8 @@ BAD = {
                                ["solver.lm_damping_update = 'nielsen'", "gain", "fixed"]),
     "zero damping switch": ({"solver": {"lm_damping_switch": 0}},
                             ["solver.lm_damping_switch = 0", "> 0"]),
+    "unknown lm factor": ({"solver": {"lm_factor": "sparse"}},
+                          ["solver.lm_factor = 'sparse'", "'envelope', 'dense'"]),
     "unknown lm step": ({"solver": {"lm_step": "dogleg"}},
                         ["solver.lm_step = 'dogleg'", "must be one of 'hinge', 'active_set'"]),
     "unknown usd": ({"output": {"usd": "usdz"}}, ["output.usd = 'usdz'", "'usda', 'usdc', 'none'"]),
@@ -593,10 +595,10 @@ def test_solver_choices_follow_the_solver(tmp_path):
     # value the solver offers must load and reach SolverSettings
     from torchgait.api import solver_settings
     from torchgait.solve.jacobian import MODES
-    from torchgait.solve.penalty import LM_DAMPING_UPDATES, LM_DAMPINGS
+    from torchgait.solve.penalty import LM_DAMPING_UPDATES, LM_DAMPINGS, LM_FACTORS
 
     for key, values in (("lm_damping", LM_DAMPINGS), ("lm_jacobian", MODES),
-                        ("lm_damping_update", LM_DAMPING_UPDATES)):
+                        ("lm_damping_update", LM_DAMPING_UPDATES), ("lm_factor", LM_FACTORS)):
         for v in values:
             cfg = load_config(_write(tmp_path, f"solver: {{{key}: {v}}}\n"))
             assert getattr(solver_settings(cfg), key) == v

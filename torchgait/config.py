@@ -15,7 +15,8 @@ dataclass field below. Sections and what they hold:
                     utp_top (spine3 | shoulders), the upper end of the UTP trunk line
     discretization  segments_per_stage, samples_per_segment, tolerances {family: tol}
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
-                    hinge), lm_jacobian (pointwise | colours | direct), lm_damping
+                    hinge), lm_jacobian (pointwise | colours | direct), lm_factor
+                    (envelope | dense), lm_damping
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
                     lm_damping_update (gain | fixed),
                     lm_geodesic (>= 0, 0 off), lm_reuse (0 <= . < 1, 0 off), phases,
@@ -233,6 +234,7 @@ class SolverSection:
     inner: str = "lm"
     lm_step: str = "active_set"
     lm_jacobian: str = "pointwise"
+    lm_factor: str = "envelope"
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
     lm_damping_update: str = "gain"
@@ -588,6 +590,7 @@ _SCHEMA: dict[str, Any] = {
         "inner": _choice("lm", "lbfgs"),
         "lm_step": _choice("hinge", "active_set"),
         "lm_jacobian": _choice("pointwise", "colours", "direct"),
+        "lm_factor": _choice("envelope", "dense"),
         "lm_damping": _choice("adaptive", "marquardt", "geometric"),
         "lm_damping_switch": _POSITIVE,
         "lm_damping_update": _choice("gain", "fixed"),

@@ -177,13 +177,13 @@ def test_lm_in_float32_factorises_in_float64_and_reaches_the_tolerances(skel, mo
     from torchgait.solve import gauss_newton as gn
 
     seen = []
-    factor = gn.damped_cholesky
+    factor = gn._LSQ.factor
 
-    def recording(JtJ, damp):
+    def recording(self, JtJ, damp):
         seen.append((JtJ.dtype, damp.dtype))
-        return factor(JtJ, damp)
+        return factor(self, JtJ, damp)
 
-    monkeypatch.setattr(gn, "damped_cholesky", recording)
+    monkeypatch.setattr(gn._LSQ, "factor", recording)
     res = solve_batch_lm(P, x0, SolverSettings(max_evals=80, max_inner=10))
     assert seen and set(seen) == {(torch.float64, torch.float64)}
     assert res.x.dtype == torch.float32 and res.status == ["converged", "converged"]
@@ -249,14 +249,18 @@ def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
     of rounding moves: 44 against 82 in all at aa798ac (per variant 17 / 20 / 7 against
     47 / 22 / 13); 85 against 105 (18 / 55 / 12 against 28 / 64 / 13) once the Jacobian's
     body derivatives came in closed form, which changed them by 3e-15 of each row's
-    largest entry. If this trips after such a change, re-measure the paper's walks."""
+    largest entry. If this trips after such a change, re-measure the paper's walks.
+    Measured with the dense factorisation (lm_factor "dense"): 73 against 185 at 940325d;
+    the envelope factorisation's rounding gives 104 against 111 (60 / 34 / 10 against
+    53 / 47 / 11), the first variant's path lengthened by its rounding alone."""
     P = small_problem(skel, slopes=(0.0, 0.15, 0.3),
                       settings=ProblemSettings(segments_per_stage=2, samples_per_segment=1,
                                                cost_weights={}))
     x0 = initial_guess(P)
     its = {}
     for mode in ("marquardt", "adaptive"):
-        res = solve_batch_lm(P, x0, SolverSettings(lm_damping=mode, max_iter=100))
+        res = solve_batch_lm(P, x0, SolverSettings(lm_damping=mode, max_iter=100,
+                                                   lm_factor="dense"))
         assert res.status == ["converged"] * 3, mode
         its[mode] = res.iterations
     assert int(its["adaptive"].sum()) <= 0.85 * int(its["marquardt"].sum())

@@ -43,6 +43,7 @@ import torch
 from .. import cache
 from ..gait.problem import COST_TERMS, cat_variants, take_variants
 from .coloring import greedy_coloring
+from .envelope import EnvelopePlan, envelope_cholesky, envelope_order
 from .jacobian import compressed_jacobian
 from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
 
@@ -50,6 +51,9 @@ from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
 # rows); (structure key, active cost terms) -> (pattern, column colours)
 _PATTERNS: dict = {}
 _COLORINGS: dict = {}
+# (structure key, active cost terms) -> the LM factor's variable order and layouts
+# (`_factor_layout`)
+_ORDERS: dict = {}
 # the structural pattern is the union of the significant entries of the dense Jacobian at
 # this many random points, the guess plus this much noise (lever-scaled units)
 _PATTERN_POINTS = 3
@@ -318,6 +322,49 @@ def _coloring(key, pattern: torch.Tensor) -> torch.Tensor:
     return colors
 
 
+def _factor_layout(key, pattern: torch.Tensor) -> dict:
+    """The variable order in which the LM factorises its normal matrices
+    (SolverSettings.lm_factor "envelope", solve/envelope.py) for the (M, n) bool Jacobian
+    pattern: perm (n,) (the factor's variable k is the problem's perm[k]), inv (n,) its
+    inverse, plan (the EnvelopePlan of J^T J's pattern in that order: every normal matrix
+    the solver forms has its nonzeros within it), and the layout of a sparse J with its
+    columns in that order: take (nnz,), the entries of the pattern's row-major layout in
+    the new row-major order, idx (2, nnz) their (row, column), t_order (nnz,) their
+    column-major order (`weighted_normal`). The order comes from the on-disk cache where it
+    holds a permutation of n under key, else from `envelope_order` (0.3 s on the level walk)
+    and is stored."""
+    M, n = pattern.shape
+    r, c = pattern.nonzero(as_tuple=True)
+    rc, cc = r.cpu(), c.cpu()
+    ones = torch.ones(rc.numel(), dtype=torch.float32)
+    P = torch.sparse_coo_tensor(torch.stack([rc, cc]), ones, (M, n), check_invariants=False,
+                                is_coalesced=True)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        G = torch.sparse.mm(P.t().coalesce(), P).to_dense() != 0       # (n, n) J^T J's pattern
+    perm = None
+    if STORE_PATTERNS:
+        stored = cache.load("lm_order", key)
+        if (isinstance(stored, torch.Tensor) and stored.dtype == torch.long
+                and tuple(stored.shape) == (n,)
+                and torch.equal(stored.sort().values, torch.arange(n))):
+            perm = stored
+    if perm is None:
+        perm = envelope_order(G)
+        if STORE_PATTERNS:
+            cache.save("lm_order", key, perm)
+    inv = torch.empty_like(perm)
+    inv[perm] = torch.arange(n)
+    plan = EnvelopePlan(G[perm[:, None], perm])
+    c2 = inv[cc]
+    take = torch.argsort(rc * n + c2)
+    idx = torch.stack([rc[take], c2[take]])
+    t_order = torch.argsort(idx[1] * M + idx[0])
+    dev = pattern.device
+    return dict(perm=perm.to(dev), inv=inv.to(dev), plan=plan, take=take.to(dev),
+                idx=idx.to(dev), t_order=t_order.to(dev))
+
+
 class _LSQ:
     """The least-squares residual vector F(x) (B, M) of the AL merit, and its Jacobian."""
 
@@ -325,6 +372,7 @@ class _LSQ:
         self.P, self.s = problem, settings
         self.merit = _Merit(problem, settings)
         self.colors = None
+        self._order = None
 
     def cost_residuals(self, sub, ev) -> torch.Tensor:
         """(B, M_c) residuals whose squares sum to the weighted cost / cost_scale."""
@@ -429,6 +477,7 @@ class _LSQ:
                 pat = self._pattern(sub, x, lam, rho)
                 _COLORINGS[key] = (pat, _coloring(key, pat))
             self.pattern, self.colors = _COLORINGS[key]
+            self._key = key
             self.n_colors = int(self.colors.max()) + 1
             self.nz_rows, self.nz_cols = self.pattern.nonzero(as_tuple=True)
             # the sparse Jacobians' entries (the pattern's, row-major) in column-major order:
@@ -440,6 +489,47 @@ class _LSQ:
         return compressed_jacobian(
             sub, x, seeds, lambda ev: self.residual_of(sub, ev, lam, rho, clamp),  # noqa: B023
             self.s.lm_jacobian, primal)
+
+    def _ordering(self) -> dict | None:
+        """`_factor_layout` of this problem's pattern (known after its first Jacobian), or
+        None when the normal matrices are factorised in the variables' own order
+        (SolverSettings.lm_factor "dense")."""
+        if self.s.lm_factor == "dense":
+            return None
+        if self._order is None:
+            if self._key not in _ORDERS:
+                _ORDERS[self._key] = _factor_layout(self._key, self.pattern)
+            self._order = _ORDERS[self._key]
+        return self._order
+
+    def ordered(self, J: torch.Tensor) -> torch.Tensor:
+        """A sparse J (M, n) of `sparse_jacobian` (the pattern's layout) with its columns in
+        the factor's order (`_factor_layout`): the matrix the LM forms its normal equations,
+        steps and active sets from. Its steps go back to the variables' order by `to_x`."""
+        o = self._ordering()
+        if o is None:
+            return J
+        return torch.sparse_coo_tensor(o["idx"], J.values()[o["take"]], J.shape,
+                                       check_invariants=False, is_coalesced=True)
+
+    def to_x(self, dx: torch.Tensor) -> torch.Tensor:
+        """(..., n) in the factor's order (`ordered`) -> the same in the variables' order."""
+        o = self._ordering()
+        return dx if o is None else dx.index_select(-1, o["inv"])
+
+    @property
+    def lm_order(self) -> torch.Tensor:
+        """The column-major order of `ordered` Jacobians' entries (`weighted_normal`)."""
+        o = self._ordering()
+        return self.t_order if o is None else o["t_order"]
+
+    def factor(self, JtJ: torch.Tensor, damp: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """The Cholesky factor of JtJ + diag(damp) for a normal matrix of `ordered`
+        Jacobians: `envelope_cholesky` in the factor's order, or `damped_cholesky`."""
+        o = self._ordering()
+        if o is None:
+            return damped_cholesky(JtJ, damp)
+        return envelope_cholesky(JtJ, damp, o["plan"])
 
     def jacobian(self, sub, x, lam, rho) -> tuple[torch.Tensor, torch.Tensor]:
         """F (B, M) and the dense J (B, M, n) at x (B, n)."""
@@ -528,7 +618,7 @@ class _LSQ:
 
     @staticmethod
     def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256,
-                        Jcsr=None, order=None):
+                        Jcsr=None, order=None, factor=None):
         """The minimiser of the damped piecewise-quadratic model
             m(dx) = 0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx,
         A(dx) = always-active rows and the inequality rows with F + J dx > 0, by semismooth
@@ -567,12 +657,14 @@ class _LSQ:
         order, `weighted_normal`); F: (M,) unclamped rows; always:
         (M,) bool; JtJ (n, n), g (n,): the normal equations of the rows active at dx = 0;
         damp: (n,). max_sweeps 1: the plain Gauss-Newton step of the rows active at 0.
-        Returns dx (n,); zeros when the matrix is not positive definite.
+        factor: f(JtJ, damp) -> (L, info), the factorisation (`_LSQ.factor`; None:
+        `damped_cholesky`). Returns dx (n,); zeros when the matrix is not positive definite.
         """
+        factor = damped_cholesky if factor is None else factor
         if Jcsr is None:
             Jcsr = Js.to_sparse_csr()
         base = always | (F > 0)
-        L, info = damped_cholesky(JtJ, damp)
+        L, info = factor(JtJ, damp)
         if info != 0:
             return torch.zeros_like(g)
         y0 = _cho_solve(g[:, None], L)[:, 0]                # A0^-1 g
@@ -619,7 +711,7 @@ class _LSQ:
             dJtJ, dg = _LSQ.weighted_normal(Js, piece.to(F.dtype) - base.to(F.dtype), F,
                                             order)
             JtJ, g, base = JtJ + dJtJ, g + dg, piece
-            L, info = damped_cholesky(JtJ, damp)
+            L, info = factor(JtJ, damp)
             if info != 0:
                 return dx
             y0 = _cho_solve(g[:, None], L)[:, 0]
@@ -774,20 +866,20 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
         _, r, _ = lsq.merit.violation_at(x, every)
         rho = torch.full((B,), s.descent_rho, dtype=x.dtype, device=x.device)
         Fu, Js = lsq.sparse_jacobian(problem, x, torch.zeros_like(r), rho, clamp=False)
-        Fu, Js = Fu.to(LINEAR_ALGEBRA_DTYPE), [_wide(J) for J in Js]
+        Fu, Js = Fu.to(LINEAR_ALGEBRA_DTYPE), [lsq.ordered(_wide(J)) for J in Js]
         nc = Fu.shape[1] - r.shape[1]
         Ft = torch.cat([Fu[:, :nc], torch.zeros_like(r)], 1)    # the equalities held
         always = lsq.always_active(Fu.shape[1])
         steps = []
         for b in range(B):
-            JtJ, g = lsq.masked_normal(Js[b], always, Ft[b], lsq.t_order)
+            JtJ, g = lsq.masked_normal(Js[b], always, Ft[b], lsq.lm_order)
             D = damping_scale(JtJ.diagonal()[None], torch.zeros(1, dtype=JtJ.dtype,
                                                                 device=x.device),
                               "geometric")[0]
-            L, info = damped_cholesky(JtJ, s.descent_mu * D)
+            L, info = lsq.factor(JtJ, s.descent_mu * D)
             steps.append(-_cho_solve(g[:, None], L)[:, 0] if info == 0
                          else torch.zeros_like(g))
-        return torch.stack(steps).to(x.dtype)
+        return lsq.to_x(torch.stack(steps)).to(x.dtype)
 
 
 def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, evals, ii,
@@ -806,7 +898,7 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
     rows active at x; damp (b, n). Returns (b, n).
     """
     with torch.no_grad():
-        Fh = lsq.residual(sub, x + (h * v).to(x.dtype), lam, rho).to(v.dtype)  # clamped
+        Fh = lsq.residual(sub, x + (h * lsq.to_x(v)).to(x.dtype), lam, rho).to(v.dtype)
     evals[ii] += todo.long()
     out = v.clone()
     for b in range(v.shape[0]):
@@ -816,7 +908,7 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
         lin = torch.where(always | (lin > 0), lin, torch.zeros_like(lin))
         fvv = (2.0 / h ** 2) * (Fh[b] - lin)
         active0 = always | (Fu[b] > 0)
-        L, info = damped_cholesky(JtJ[b], damp[b])
+        L, info = lsq.factor(JtJ[b], damp[b])
         if info != 0 or not bool(torch.isfinite(fvv).all()):
             continue
         rhs = torch.sparse.mm(Js[b].t(), (fvv * active0)[:, None])
@@ -883,14 +975,15 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                                                  st.rho[fi], clamp=not active_set,
                                                  primal=[at_x[b] for b in fresh])
                 for j, b in enumerate(fresh):
-                    kept_J[b] = [_wide(Js_f[j]), None, Fu_f[j].to(LINEAR_ALGEBRA_DTYPE)]
+                    kept_J[b] = [lsq.ordered(_wide(Js_f[j])), None,
+                                 Fu_f[j].to(LINEAR_ALGEBRA_DTYPE)]
             Fu = torch.stack([kept_J[b][2] for b in idx])
             Js = [kept_J[b][0] for b in idx]
             always = (lsq.always_active(Fu.shape[1]) if active_set
                       else torch.ones(Fu.shape[1], dtype=torch.bool, device=x0.device))
             act = always | (Fu > 0)
             F = Fu * act
-            normal = [lsq.masked_normal(J, a, f, lsq.t_order)
+            normal = [lsq.masked_normal(J, a, f, lsq.lm_order)
                       for J, a, f in zip(Js, act, Fu, strict=True)]
             JtJ = torch.stack([a for a, _ in normal])
             g = torch.stack([b for _, b in normal])
@@ -918,7 +1011,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 break
             # one sweep of the active-set iteration is the plain Gauss-Newton step
             steps = [lsq.active_set_step(Js[b], Fu[b], always, JtJ[b], g[b, :, 0], m[b] * D[b],
-                                         sweeps, Jcsr=Jcsr[b], order=lsq.t_order)
+                                         sweeps, Jcsr=Jcsr[b], order=lsq.lm_order,
+                                         factor=lsq.factor)
                      if bool(todo[b])
                      else torch.zeros_like(g[b, :, 0]) for b in range(len(idx))]
             dx = torch.stack(steps)
@@ -928,7 +1022,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             # trust region in the (lever-scaled) variables: at most max_step per entry
             big = dx.abs().max(-1, keepdim=True).values
             dx = dx * (s.max_step / big.clamp(min=s.max_step))
-            xt = x[ii] + dx.to(x.dtype)
+            xt = x[ii] + lsq.to_x(dx).to(x.dtype)    # dx in the factor's variable order
             if gain:
                 # the decrease of the sum of squares that the step's (undamped) model
                 # predicts: |F_A|^2 - |[F + J dx]_A(dx)|^2

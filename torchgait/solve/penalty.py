@@ -32,6 +32,7 @@ from .lbfgs import History, armijo_search
 
 STATUSES = ("converged", "max_iter", "diverged", "infeasible")
 LM_DAMPINGS = ("adaptive", "marquardt", "geometric")
+LM_FACTORS = ("envelope", "dense")
 # SolverSettings.lm_damping_update: the LM damping's update between trial steps
 LM_DAMPING_UPDATES = ("gain", "fixed")
 
@@ -77,6 +78,12 @@ class SolverSettings:
         pointwise in time), "colours" (written-out forward mode of the body along each
         colour) or "direct" (functorch's forward mode through the whole residual). Equal to
         rounding; "pointwise" is the fastest.
+    lm_factor: how the LM factorises its normal matrices J^T J + damping (solve/envelope.py):
+        "envelope" (the default: in the reverse Cuthill-McKee order of J^T J's graph, block
+        row by block row within the envelope, about a sixth of the dense factorisation's
+        flops on the level walk; on the CPU in float64, else "dense" in that order) or
+        "dense" (LAPACK's dense Cholesky in the variables' own order, as before). Equal to
+        rounding, which moves a solve's path as any rounding does.
     lm_damping: the LM damping's diagonal scaling (solve/gauss_newton.py `damping_scale`):
         "adaptive" (the default: Marquardt's diag(J^T J) while a variant's worst violation is
         above lm_damping_switch tolerances, then its geometric mean with Levenberg's
@@ -159,6 +166,7 @@ class SolverSettings:
     lm_step: str = "active_set"
     active_set_sweeps: int = 20
     lm_jacobian: str = "pointwise"
+    lm_factor: str = "envelope"
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
     lm_damping_update: str = "gain"
@@ -181,6 +189,9 @@ class SolverSettings:
         if self.lm_jacobian not in JACOBIAN_MODES:
             raise ValueError(f"lm_jacobian = {self.lm_jacobian!r}: allowed "
                              + ", ".join(map(repr, JACOBIAN_MODES)))
+        if self.lm_factor not in LM_FACTORS:
+            raise ValueError(f"lm_factor = {self.lm_factor!r}: allowed "
+                             + ", ".join(map(repr, LM_FACTORS)))
         if self.lm_damping not in LM_DAMPINGS:
             raise ValueError(f"lm_damping = {self.lm_damping!r}: allowed "
                              + ", ".join(map(repr, LM_DAMPINGS)))

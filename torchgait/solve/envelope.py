@@ -1,0 +1,238 @@
+"""The LM's normal matrices factorised within their envelope, in a bandwidth-reducing order.
+
+J^T J of the gait problem (n = 1282 variables on the paper's walk) is 15 % nonzero: a
+control point meets only the samples of its own spline segments, and the rows that reach
+across a whole stage (the stage durations, the contact drift of a stance) are a few. In the
+variables' own order (joint by joint, then time) its nonzeros are spread over the whole
+matrix, and a factor in that order fills in completely; in the reverse Cuthill-McKee order
+of its graph (`rcm_order`) every row's nonzeros lie within a short distance to the left of
+the diagonal (its envelope), and the Cholesky factor fills in only within that envelope.
+Factorised by blocks of BLOCK rows, each block row needs one triangular solve against the
+part of the factor its envelope reaches, one product and one small dense factorisation
+(`envelope_cholesky`): on the level walk's matrices about a sixth of the dense
+factorisation's flops.
+
+The blocks go through torch's own CPU library's BLAS and LAPACK (dtrsm, dgemm, dpotrf,
+through ctypes, as `gauss_newton.damped_cholesky`), in place on one copy of the matrix: no
+copies of the sub-blocks. Where those are not at hand (CUDA, float32, a library that does
+not export them or does not give the factor of a test matrix) it is the dense factorisation
+of the same matrix, which is right in any order.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import sys
+from pathlib import Path
+
+import torch
+
+# rows per block of the blocked factorisation: 24 to 96 came within 15 % of each other on
+# the level walk's matrices (one thread); smaller blocks follow the envelope more closely,
+# larger ones run the BLAS faster
+BLOCK = 32
+
+
+def _neighbours(adjacency: torch.Tensor) -> list[list[int]]:
+    A = adjacency.detach().to("cpu", torch.bool).clone()
+    A.fill_diagonal_(False)
+    return [row.nonzero().flatten().tolist() for row in A]
+
+
+def rcm_order(adjacency: torch.Tensor, root: int | None = None, nbrs=None) -> torch.Tensor:
+    """The reverse Cuthill-McKee order of a symmetric graph: adjacency (n, n) bool (the
+    diagonal is ignored) -> (n,) long, the permutation p with new index k = old index p[k].
+
+    Breadth-first numbering, a node's unnumbered neighbours in order of increasing degree
+    (ties by index: deterministic), from root (None: a pseudo-peripheral node of the
+    largest component by George and Liu's search, from its node of least degree to the
+    farthest node of least degree while the distance grows), then every other component
+    from its node of least degree; the whole order reversed. nbrs: the adjacency lists, when
+    the caller has them."""
+    nbrs = _neighbours(adjacency) if nbrs is None else nbrs
+    n = len(nbrs)
+    deg = [len(v) for v in nbrs]
+
+    def levels(r: int) -> list[list[int]]:
+        lev, mark, front = [[r]], {r}, [r]
+        while True:
+            nxt = sorted({w for v in front for w in nbrs[v] if w not in mark})
+            if not nxt:
+                return lev
+            mark.update(nxt)
+            lev.append(nxt)
+            front = nxt
+
+    if root is None:
+        big = max(range(n), key=lambda v: (deg[v], -v)) if n else 0
+        lev = levels(big)
+        root = min((v for lv in lev for v in lv), key=lambda v: (deg[v], v))
+        lev = levels(root)
+        while True:
+            cand = min(lev[-1], key=lambda v: (deg[v], v))
+            lev2 = levels(cand)
+            if len(lev2) <= len(lev):
+                break
+            root, lev = cand, lev2
+    seen = [False] * n
+    order: list[int] = []
+    for start in [root] + sorted(range(n), key=lambda v: (deg[v], v)):
+        if seen[start]:
+            continue
+        seen[start] = True
+        queue, head = [start], 0
+        while head < len(queue):
+            v = queue[head]
+            head += 1
+            new = sorted((w for w in nbrs[v] if not seen[w]), key=lambda w: (deg[w], w))
+            for w in new:
+                seen[w] = True
+            queue += new
+        order += queue
+    return torch.tensor(order[::-1], dtype=torch.long)
+
+
+def envelope_order(adjacency: torch.Tensor, tries: int = 16, block: int = BLOCK
+                   ) -> torch.Tensor:
+    """The reverse Cuthill-McKee order (`rcm_order`) whose blocked envelope factorisation
+    takes the fewest flops (`EnvelopePlan.flops`), of George and Liu's root and `tries`
+    roots spread evenly over the nodes with neighbours: adjacency (n, n) bool -> (n,) long.
+
+    The gait problem's graph has a diameter of 5 (the stage durations and the contact
+    drift rows reach across whole stages), where a pseudo-peripheral root is a weak guide:
+    on the level walk's J^T J the roots' factorisations span 50 to 167 million
+    multiply-adds (the dense one: 351), George and Liu's 82."""
+    nbrs = _neighbours(adjacency)
+    A = adjacency.to("cpu", torch.bool)
+    linked = [v for v in range(len(nbrs)) if nbrs[v]]
+    roots = [None] + [linked[i * len(linked) // tries] for i in range(tries)] if linked else [None]
+    best, best_f = None, float("inf")
+    for r in roots:
+        p = rcm_order(A, r, nbrs)
+        f = EnvelopePlan(A[p[:, None], p], block).flops()
+        if f < best_f:
+            best, best_f = p, f
+    return best
+
+
+class EnvelopePlan:
+    """The blocks of the factorisation of a symmetric matrix with a given nonzero pattern,
+    in the order of that pattern's rows (the caller permutes the matrix first).
+
+    pattern: (n, n) bool, symmetric, the possible nonzeros of every matrix to be factorised
+    (a superset is right, only slower). first[i]: the column of row i's first possible
+    nonzero (i where there is none left of the diagonal); blocks: (i0, i1, lo) per block row
+    i0:i1, lo = the least first[] of its rows. A Cholesky factor's nonzeros lie within the
+    envelope {(i, j): first[i] <= j <= i} of its matrix, so block row i0:i1 of L has
+    nonzeros in columns lo:i1 only."""
+
+    def __init__(self, pattern: torch.Tensor, block: int = BLOCK):
+        P = pattern.to("cpu", torch.bool)
+        n = P.shape[0]
+        idx = torch.arange(n)
+        low = torch.tril(P, -1)
+        has = low.any(1)
+        self.first = torch.where(has, low.to(torch.uint8).argmax(1), idx)
+        self.n, self.block = n, block
+        self.blocks = [(i0, min(n, i0 + block), int(self.first[i0:i0 + block].min()))
+                       for i0 in range(0, n, block)]
+
+    def flops(self) -> float:
+        """The blocked factorisation's multiply-adds (the dense one's: n^3 / 6)."""
+        f = 0.0
+        for i0, i1, lo in self.blocks:
+            b, w = i1 - i0, i0 - lo
+            f += b * w * w / 2 + b * b * w + b ** 3 / 6
+        return f
+
+
+def envelope_cholesky(A: torch.Tensor, damp: torch.Tensor, plan: EnvelopePlan
+                      ) -> tuple[torch.Tensor, int]:
+    """The lower Cholesky factor L of A + diag(damp) and LAPACK's info (0: positive
+    definite), as `gauss_newton.damped_cholesky` gives it (for `_cho_solve`; the triangle
+    above L's diagonal is not zeroed), factorised block row by block row within the
+    envelope of plan: A (n, n) symmetric to the bit with its nonzeros within plan's
+    pattern, damp (n,) -> L (n, n), int.
+
+    L's lower triangle outside the envelope is A's there, zero. In torch's row-major array
+    the factor is the column-major lower factor of the same symmetric matrix (as
+    damped_cholesky's); for each block row i0:i1 (column-major rows) with envelope from
+    column lo:
+        L[i0:i1, lo:i0] = A[i0:i1, lo:i0] L[lo:i0, lo:i0]^-T         (dtrsm)
+        A[i0:i1, i0:i1] -= L[i0:i1, lo:i0] L[i0:i1, lo:i0]^T          (dgemm)
+        L[i0:i1, i0:i1] = chol(A[i0:i1, i0:i1])                       (dpotrf)
+    the left-looking block Cholesky, exact within the envelope since L[i, j] = 0 for j <
+    first[i]."""
+    from .gauss_newton import damped_cholesky
+
+    blas = _torch_blas() if A.device.type == "cpu" and A.dtype == torch.float64 else None
+    if blas is None or A.shape[0] != plan.n:
+        return damped_cholesky(A, damp)
+    M = A.clone(memory_format=torch.contiguous_format)
+    M.diagonal().add_(damp)
+    return M.mT, blas(M, plan.blocks)
+
+
+@functools.cache
+def _torch_blas():
+    """f(M, blocks) -> info: the blocked envelope factorisation in place on a contiguous
+    float64 (n, n) tensor, by dtrsm, dgemm and dpotrf from torch's CPU library; None where
+    they are not exported or do not give torch's factor of a test matrix to rounding."""
+    if sys.byteorder != "little":
+        return None
+    lib_dir = Path(torch.__file__).parent / "lib"
+    for name in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
+        try:
+            lib = ctypes.CDLL(str(lib_dir / name))
+            trsm, gemm, potrf = lib.dtrsm_, lib.dgemm_, lib.dpotrf_
+            break
+        except (OSError, AttributeError):
+            continue
+    else:
+        return None
+    for f in (trsm, gemm, potrf):
+        f.restype = None
+    # the integers as 64-bit zeros with the value in their low bytes: right for the 32-bit
+    # (LP64) and 64-bit (ILP64) interfaces alike on a little-endian machine
+    ref = ctypes.byref
+    R, L, T, N = (ctypes.c_char_p(c) for c in (b"R", b"L", b"T", b"N"))
+    one, minus = ctypes.c_double(1.0), ctypes.c_double(-1.0)
+
+    def factor(M: torch.Tensor, blocks) -> int:
+        n = M.shape[0]
+        base = M.data_ptr()
+        ld, info = ctypes.c_int64(n), ctypes.c_int64(0)
+
+        def at(i, j):                   # column-major element (i, j)
+            return ctypes.c_void_p(base + 8 * (i + j * n))
+
+        for i0, i1, lo in blocks:
+            b = ctypes.c_int64(i1 - i0)
+            if lo < i0:
+                k = ctypes.c_int64(i0 - lo)
+                trsm(R, L, T, N, ref(b), ref(k), ref(one), at(lo, lo), ref(ld), at(i0, lo),
+                     ref(ld))
+                gemm(N, T, ref(b), ref(b), ref(k), ref(minus), at(i0, lo), ref(ld),
+                     at(i0, lo), ref(ld), ref(one), at(i0, i0), ref(ld))
+            potrf(L, ref(b), at(i0, i0), ref(ld), ref(info))
+            if info.value != 0:
+                return int(info.value) + i0
+        return 0
+
+    # a test matrix with an envelope: a band of half width 3 plus a dense last row, 3 blocks
+    g = torch.Generator().manual_seed(0)
+    n = 11
+    i = torch.arange(n)
+    pat = ((i[:, None] - i[None]).abs() <= 3) | (i[:, None] == n - 1) | (i[None] == n - 1)
+    X = torch.randn(n, n, dtype=torch.float64, generator=g) * pat
+    S = torch.triu(X, 1)
+    S = S + S.T
+    S = S + torch.diag(S.abs().sum(1) + 1.0)      # diagonally dominant: positive definite
+    plan = EnvelopePlan(S != 0, block=4)
+    M = S.clone()
+    if factor(M, plan.blocks) != 0 or not torch.allclose(torch.tril(M.mT),
+                                                         torch.linalg.cholesky(S),
+                                                         rtol=1e-12, atol=1e-12):
+        return None
+    return factor
