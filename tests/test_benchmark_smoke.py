@@ -21,11 +21,13 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
                        "--max-iter", "2", "--dtype", "float64", "--problems", "sweep",
                        "--peers", "slsqp,nosuchpeer", "--peer-variants", "1",
                        "--peer-max-iter", "2", "--peer-max-time", "20", "--threads", "1",
-                       "--descent-target", "1e-3", "--out", str(out)]) == 0
+                       "--descent-target", "1e-3", "--lm-factor", "dense",
+                       "--out", str(out)]) == 0
     data = json.loads(out.with_suffix(".json").read_text())
     assert data["complete"] is True
     # the descent target reaches every solve, and the report says so
     assert all(r["settings"]["descent_target"] == 1e-3 for r in data["rows"])
+    assert all(r["settings"]["lm_factor"] == "dense" for r in data["rows"])
     assert [(r["problem"], r["B"]) for r in data["rows"]] == [("sweep", 1), ("sweep", 2)]
     assert all(r["wall_s"] > 0 and 0 <= r["converged"] <= r["B"] for r in data["rows"])
     # each row names its variants and their costs (the peers' rows carry theirs)
@@ -38,6 +40,7 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     assert "nosuchpeer**: not run" in text
     assert "ratio torchgait/slsqp" in text
     assert "at or below 0.001 (solver.descent_target" in text
+    assert "solver.lm_factor = `dense`" in text
     assert "| conv. | cost | peak MiB |" in text and "| cost (median) |" in text
     assert data["info"]["threads"] == 1
     # the tests' own pattern cache (tests/conftest.py), named in the report
