@@ -10,7 +10,8 @@ the diagonal (its envelope), and the Cholesky factor fills in only within that e
 Factorised by blocks of BLOCK rows, each block row needs one triangular solve against the
 part of the factor its envelope reaches, one product and one small dense factorisation
 (`envelope_cholesky`): on the level walk's matrices about a sixth of the dense
-factorisation's flops.
+factorisation's flops at BLOCK = 32, a fifth at 64 (47.8 and 64.0 million multiply-adds
+against 351).
 
 The blocks go through torch's own CPU library's BLAS and LAPACK (dtrsm, dgemm, dpotrf,
 through ctypes, as `gauss_newton.damped_cholesky`), in place on one copy of the matrix: no
@@ -28,10 +29,15 @@ from pathlib import Path
 
 import torch
 
-# rows per block of the blocked factorisation: 24 to 96 came within 15 % of each other on
-# the level walk's matrices (one thread); smaller blocks follow the envelope more closely,
-# larger ones run the BLAS faster
-BLOCK = 32
+# rows per block of the blocked factorisation. On the level walk's matrices (n = 1282,
+# 30 of them, the 2-core benchmark machine), ms per factorisation, the copy of the matrix
+# included (5.7 ms with 2 threads, 9.5 with 1), against the dense factorisation's:
+#   block           16     32     64    128    dense
+#   1 thread      17.4   16.5   16.0   18.6    35.6
+#   2 threads     32.2   22.1   16.8   15.0    20.8
+# small blocks follow the envelope more closely, large ones run the BLAS (and its threads)
+# better
+BLOCK = 64
 
 
 def _neighbours(adjacency: torch.Tensor) -> list[list[int]]:
@@ -101,7 +107,7 @@ def envelope_order(adjacency: torch.Tensor, tries: int = 16, block: int = BLOCK
 
     The gait problem's graph has a diameter of 5 (the stage durations and the contact
     drift rows reach across whole stages), where a pseudo-peripheral root is a weak guide:
-    on the level walk's J^T J the roots' factorisations span 50 to 167 million
+    on the level walk's J^T J, in blocks of 32, the roots' factorisations span 50 to 167 million
     multiply-adds (the dense one: 351), George and Liu's 82."""
     nbrs = _neighbours(adjacency)
     A = adjacency.to("cpu", torch.bool)

@@ -80,7 +80,7 @@ class SolverSettings:
         rounding; "pointwise" is the fastest.
     lm_factor: how the LM factorises its normal matrices J^T J + damping (solve/envelope.py):
         "envelope" (the default: in the reverse Cuthill-McKee order of J^T J's graph, block
-        row by block row within the envelope, about a sixth of the dense factorisation's
+        row by block row within the envelope, about a fifth of the dense factorisation's
         flops on the level walk; on the CPU in float64, else "dense" in that order) or
         "dense" (LAPACK's dense Cholesky in the variables' own order, as before). Equal to
         rounding, which moves a solve's path as any rounding does.
