@@ -230,3 +230,43 @@ def test_a_jacobian_given_the_body_at_its_point_is_the_same_bit_for_bit():
         assert torch.equal(F1, F0)
         for a, b in zip(J1, J0, strict=True):
             assert torch.equal(a.values(), b.values())
+
+
+@pytest.mark.parametrize("clamp", [False, True])
+def test_the_jacobian_from_the_raw_rows_is_the_forward_mode_through_the_residual(clamp):
+    """The LM forms the compressed Jacobian of F's raw rows (`_LSQ.raw_rows`: the cost rows,
+    the constraint residuals before their scaling) and scales the constraint rows' entries
+    afterwards (1 / tolerance, sqrt(rho), the clamp's 0 / 1): the same F, and the same
+    entries to the bit, as the forward mode through `residual_of` gives, for the unclamped
+    and the clamped rows (multipliers that put some inequality rows on either side of their
+    clamp), the dense `jacobian` and the sparse one alike."""
+    from torchgait.solve.gauss_newton import _LSQ
+    from torchgait.solve.jacobian import compressed_jacobian
+    from torchgait.solve.penalty import SolverSettings
+
+    P = small_problem(load_skeleton(), slopes=(0.0, 0.2))
+    g = torch.Generator().manual_seed(7)
+    x = initial_guess(P) + 0.01 * torch.randn(P.B, P.n_var, generator=g, dtype=torch.float64)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(P.B, dtype=torch.bool))
+    lam = torch.randn(r.shape, generator=g, dtype=torch.float64)
+    rho = torch.tensor([10.0, 3.0], dtype=torch.float64)
+    F, Js = lsq.sparse_jacobian(P, x, lam, rho, clamp=clamp)
+    n = x.shape[1]
+    seeds = torch.zeros(lsq.n_colors, n, dtype=x.dtype)
+    seeds[lsq.colors, torch.arange(n)] = 1.0
+    F0, Jc0 = compressed_jacobian(P, x, seeds,
+                                  lambda ev: lsq.residual_of(P, ev, lam, rho, clamp),
+                                  SolverSettings().lm_jacobian)
+    assert torch.equal(F, F0)
+    want = Jc0[lsq.colors[lsq.nz_cols], :, lsq.nz_rows]
+    for b in range(P.B):
+        assert torch.equal(Js[b].values(), want[:, b])
+    F1, J = lsq.jacobian(P, x, lam, rho) if clamp else (None, None)
+    if clamp:
+        assert torch.equal(F1, F0)
+        assert torch.equal(J, Jc0[lsq.colors].permute(1, 2, 0) * lsq.pattern.to(x.dtype)[None])
+    if clamp:       # some inequality rows on each side of the clamp
+        shifted = r + lam / rho[:, None]
+        ineq = ~lsq.merit.eq
+        assert bool((shifted[:, ineq] > 0).any()) and bool((shifted[:, ineq] < 0).any())

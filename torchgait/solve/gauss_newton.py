@@ -421,6 +421,30 @@ class _LSQ:
         F = torch.cat([self.cost_residuals(sub, ev), shifted * sr], 1)
         return (F, r) if raw else F
 
+    def raw_rows(self, sub, ev) -> torch.Tensor:
+        """(B, M) F's rows before the constraint rows' scaling: the cost rows as F has them,
+        then every constraint family's residuals as the problem gives them (in the merit's
+        order, not divided by their tolerances). F is `rows_from_raw` of them."""
+        if self.merit.names is None:
+            self.merit._layout(ev)
+        return torch.cat([self.cost_residuals(sub, ev)]
+                         + [ev.residuals[k] for k in self.merit.names], 1)
+
+    def rows_from_raw(self, raw, lam, rho, clamp: bool = True):
+        """F (B, M) from `raw_rows` (B, M), by the operations `residual_of` makes (the same
+        values to the bit), and (B, R) bool or None: the constraint rows whose derivative
+        F keeps (None: all of them; with clamp, the equalities and the inequality rows at
+        or above their clamp, where clamp(min=0)'s derivative is 1)."""
+        nc = raw.shape[1] - self.merit.tol.shape[0]
+        r = raw[:, nc:] / self.merit.tol
+        sr = rho.sqrt()[:, None]
+        shifted = r + lam / rho[:, None]
+        keep = None
+        if clamp:
+            keep = self.merit.eq | (shifted >= 0)
+            shifted = torch.where(self.merit.eq, shifted, shifted.clamp(min=0))
+        return torch.cat([raw[:, :nc], shifted * sr], 1), keep
+
     def always_active(self, n_rows: int) -> torch.Tensor:
         """(M,) bool: the rows whose square always enters F (cost rows and equalities)."""
         eq = self.merit.eq
@@ -470,6 +494,23 @@ class _LSQ:
                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """F (B, M) and the column-compressed Jacobian Jc (K, B, M), one row per colour;
         primal: the body at x (`compressed_jacobian`), or None."""
+        raw, Jr = self._compressed_raw(sub, x, lam, rho, primal)
+        F, keep = self.rows_from_raw(raw, lam, rho, clamp)
+        nc = raw.shape[1] - self.merit.tol.shape[0]
+        con = (Jr[..., nc:] / self.merit.tol) * rho.sqrt()[:, None]
+        if keep is not None:
+            con = torch.where(keep, con, torch.zeros_like(con))
+        return F, torch.cat([Jr[..., :nc], con], -1)
+
+    def _compressed_raw(self, sub, x, lam, rho, primal=None):
+        """`raw_rows` (B, M) at x and their column-compressed Jacobian (K, B, M).
+
+        The constraint rows' scaling (1 / tolerance, sqrt(rho), the clamp's 0 / 1) is a
+        factor per row, applied to the Jacobian's entries afterwards (`_compressed`,
+        `_sparse_chunk`) by the operations the forward mode makes through `residual_of`,
+        so the entries are the same to the bit; formed through `residual_of` the forward
+        mode makes those passes over the whole compressed Jacobian (134 x 6415 on the
+        level walk, 7 MB each) where only its pattern's 108k entries are needed."""
         if self.colors is None:
             key = (_structure_key(sub), tuple(t for t in COST_TERMS
                                               if sub.settings.cost_weights.get(t, 0)))
@@ -486,9 +527,8 @@ class _LSQ:
         n = x.shape[1]
         seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
         seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
-        return compressed_jacobian(
-            sub, x, seeds, lambda ev: self.residual_of(sub, ev, lam, rho, clamp),  # noqa: B023
-            self.s.lm_jacobian, primal)
+        return compressed_jacobian(sub, x, seeds, lambda ev: self.raw_rows(sub, ev),
+                                   self.s.lm_jacobian, primal)
 
     def _ordering(self) -> dict | None:
         """`_factor_layout` of this problem's pattern (known after its first Jacobian), or
@@ -563,9 +603,19 @@ class _LSQ:
         return torch.cat(F), Js
 
     def _sparse_chunk(self, sub, x, lam, rho, clamp: bool, primal=None):
-        F, Jc = self._compressed(sub, x, lam, rho, clamp, primal)
+        raw, Jr = self._compressed_raw(sub, x, lam, rho, primal)
+        F, keep = self.rows_from_raw(raw, lam, rho, clamp)
         r, c = self.nz_rows, self.nz_cols
-        vals = Jc[self.colors[c], :, r]                          # (nnz, B)
+        vals = Jr[self.colors[c], :, r]                          # (nnz, B)
+        # the constraint rows' entries scaled as `_compressed` scales them (per entry the
+        # same operations, so the same bits)
+        nc = raw.shape[1] - self.merit.tol.shape[0]
+        con = (r >= nc).nonzero().flatten()
+        rc = r[con] - nc
+        v = (vals[con] / self.merit.tol[rc][:, None]) * rho.sqrt()[None, :]
+        if keep is not None:
+            v = torch.where(keep[:, rc].t(), v, torch.zeros_like(v))
+        vals = vals.index_copy(0, con, v)
         M, n = self.pattern.shape
         idx = torch.stack([r, c])
         # (r, c) come from nonzero() of the pattern, sorted row-major without repeats: the
