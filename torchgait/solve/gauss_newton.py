@@ -425,10 +425,14 @@ class _LSQ:
         """(B, M) F's rows before the constraint rows' scaling: the cost rows as F has them,
         then every constraint family's residuals as the problem gives them (in the merit's
         order, not divided by their tolerances). F is `rows_from_raw` of them."""
+        return torch.cat(self.raw_blocks(sub, ev), 1)
+
+    def raw_blocks(self, sub, ev) -> tuple:
+        """`raw_rows` as the tuple of its blocks, (B, M_i) each: the cost rows, then one
+        block per constraint family."""
         if self.merit.names is None:
             self.merit._layout(ev)
-        return torch.cat([self.cost_residuals(sub, ev)]
-                         + [ev.residuals[k] for k in self.merit.names], 1)
+        return (self.cost_residuals(sub, ev), *(ev.residuals[k] for k in self.merit.names))
 
     def rows_from_raw(self, raw, lam, rho, clamp: bool = True):
         """F (B, M) from `raw_rows` (B, M), by the operations `residual_of` makes (the same
@@ -495,6 +499,7 @@ class _LSQ:
         """F (B, M) and the column-compressed Jacobian Jc (K, B, M), one row per colour;
         primal: the body at x (`compressed_jacobian`), or None."""
         raw, Jr = self._compressed_raw(sub, x, lam, rho, primal)
+        raw, Jr = torch.cat(raw, 1), torch.cat(Jr, -1)
         F, keep = self.rows_from_raw(raw, lam, rho, clamp)
         nc = raw.shape[1] - self.merit.tol.shape[0]
         con = (Jr[..., nc:] / self.merit.tol) * rho.sqrt()[:, None]
@@ -503,7 +508,10 @@ class _LSQ:
         return F, torch.cat([Jr[..., :nc], con], -1)
 
     def _compressed_raw(self, sub, x, lam, rho, primal=None):
-        """`raw_rows` (B, M) at x and their column-compressed Jacobian (K, B, M).
+        """`raw_blocks` at x and their column-compressed Jacobians, block by block: two
+        tuples of (B, M_i) and (K, B, M_i) (concatenated, `raw_rows` (B, M) and (K, B, M);
+        `_sparse_chunk` gathers the pattern's entries from each block, without the
+        concatenation of the whole compressed Jacobian).
 
         The constraint rows' scaling (1 / tolerance, sqrt(rho), the clamp's 0 / 1) is a
         factor per row, applied to the Jacobian's entries afterwards (`_compressed`,
@@ -527,7 +535,7 @@ class _LSQ:
         n = x.shape[1]
         seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
         seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
-        return compressed_jacobian(sub, x, seeds, lambda ev: self.raw_rows(sub, ev),
+        return compressed_jacobian(sub, x, seeds, lambda ev: self.raw_blocks(sub, ev),
                                    self.s.lm_jacobian, primal)
 
     def _ordering(self) -> dict | None:
@@ -603,10 +611,19 @@ class _LSQ:
         return torch.cat(F), Js
 
     def _sparse_chunk(self, sub, x, lam, rho, clamp: bool, primal=None):
-        raw, Jr = self._compressed_raw(sub, x, lam, rho, primal)
+        blocks, Jb = self._compressed_raw(sub, x, lam, rho, primal)
+        raw = torch.cat(blocks, 1)
         F, keep = self.rows_from_raw(raw, lam, rho, clamp)
         r, c = self.nz_rows, self.nz_cols
-        vals = Jr[self.colors[c], :, r]                          # (nnz, B)
+        # the pattern's entries (row-major) block by block: the rows of block i are
+        # [start_i, start_i + M_i), its entries the range of r between them
+        vals, start = [], 0
+        for J in Jb:
+            lo, hi = torch.searchsorted(r, torch.tensor([start, start + J.shape[-1]],
+                                                        device=r.device)).tolist()
+            vals.append(J[self.colors[c[lo:hi]], :, r[lo:hi] - start])  # (nnz_i, B)
+            start += J.shape[-1]
+        vals = torch.cat(vals)                                   # (nnz, B)
         # the constraint rows' entries scaled as `_compressed` scales them (per entry the
         # same operations, so the same bits)
         nc = raw.shape[1] - self.merit.tol.shape[0]

@@ -158,14 +158,15 @@ def compressed_jacobian(problem, x: torch.Tensor, seeds: torch.Tensor, outer,
         problem: a GaitProblem with B variants.
         x: (B, n) design vectors.
         seeds: (K, n) directions, the same for every variant.
-        outer: Evaluation -> (B, M) tensor; pure (no data-dependent control flow on values
-            that carry a tangent).
+        outer: Evaluation -> (B, M) tensor, or a tuple of (B, M_i) tensors; pure (no
+            data-dependent control flow on values that carry a tangent).
         mode: one of MODES (module docstring).
         primal: (BodyPieces, Kinematics) of problem.evaluate(x) (its `body` and `kin`), when
             the caller has them: "pointwise" then takes the body there instead of computing
             it again (the other modes ignore it).
     Returns:
-        F (B, M) and Jc (K, B, M), Jc[k, b] = dF_b/dx_b . seeds[k].
+        F (B, M) and Jc (K, B, M), Jc[k, b] = dF_b/dx_b . seeds[k]; for a tuple-valued
+        outer, the tuples of its blocks' (B, M_i) and (K, B, M_i).
     """
     if mode not in MODES:
         raise ValueError(f"mode = {mode!r}: allowed {', '.join(map(repr, MODES))}")
