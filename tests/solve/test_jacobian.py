@@ -234,7 +234,7 @@ def test_a_jacobian_given_the_body_at_its_point_is_the_same_bit_for_bit():
 
 @pytest.mark.parametrize("clamp", [False, True])
 def test_the_jacobian_from_the_raw_rows_is_the_forward_mode_through_the_residual(clamp):
-    """The LM forms the compressed Jacobian of F's raw rows (`_LSQ.raw_rows`: the cost rows,
+    """The LM forms the compressed Jacobian of F's raw rows (`_LSQ.raw_blocks`: the cost rows,
     the constraint residuals before their scaling) and scales the constraint rows' entries
     afterwards (1 / tolerance, sqrt(rho), the clamp's 0 / 1): the same F, and the same
     entries to the bit, as the forward mode through `residual_of` gives, for the unclamped
@@ -262,10 +262,9 @@ def test_the_jacobian_from_the_raw_rows_is_the_forward_mode_through_the_residual
     want = Jc0[lsq.colors[lsq.nz_cols], :, lsq.nz_rows]
     for b in range(P.B):
         assert torch.equal(Js[b].values(), want[:, b])
-    F1, J = lsq.jacobian(P, x, lam, rho) if clamp else (None, None)
-    if clamp:
-        assert torch.equal(F1, F0)
-        assert torch.equal(J, Jc0[lsq.colors].permute(1, 2, 0) * lsq.pattern.to(x.dtype)[None])
+    F1, J = lsq.jacobian(P, x, lam, rho, clamp)
+    assert torch.equal(F1, F0)
+    assert torch.equal(J, Jc0[lsq.colors].permute(1, 2, 0) * lsq.pattern.to(x.dtype)[None])
     if clamp:       # some inequality rows on each side of the clamp
         shifted = r + lam / rho[:, None]
         ineq = ~lsq.merit.eq

@@ -644,8 +644,7 @@ def test_cost_tangent_steps_lower_the_cost_model_along_the_constraints(skel):
     _, r, _ = lsq.merit.violation_at(x, torch.ones(2, dtype=torch.bool))
     rho = torch.full((2,), s.descent_rho, dtype=x.dtype)
     F, J = lsq.jacobian(P, x, torch.zeros_like(r), rho)
-    F0, J0 = lsq._compressed(P, x, torch.zeros_like(r), rho, clamp=False)
-    Ju = (J0[lsq.colors].permute(1, 2, 0) * lsq.pattern.to(x.dtype)[None])
+    _, Ju = lsq.jacobian(P, x, torch.zeros_like(r), rho, clamp=False)
     nc = F.shape[1] - r.shape[1]
     assert float(r.abs().max()) > 100
     ratios = []

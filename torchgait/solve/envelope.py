@@ -180,25 +180,35 @@ def envelope_cholesky(A: torch.Tensor, damp: torch.Tensor, plan: EnvelopePlan
     return M.mT, blas(M, plan.blocks)
 
 
-@functools.cache
-def _torch_blas():
-    """f(M, blocks) -> info: the blocked envelope factorisation in place on a contiguous
-    float64 (n, n) tensor, by dtrsm, dgemm and dpotrf from torch's CPU library; None where
-    they are not exported or do not give torch's factor of a test matrix to rounding."""
+def torch_cpu_routines(*names: str) -> tuple | None:
+    """The Fortran BLAS / LAPACK routines `names` (e.g. "dpotrf_") from torch's own CPU
+    library (the MKL it links statically), as ctypes functions returning nothing; None on a
+    big-endian machine (the callers pass 64-bit integers whose low bytes an LP64 library
+    reads) or where the library does not export them all."""
     if sys.byteorder != "little":
         return None
     lib_dir = Path(torch.__file__).parent / "lib"
     for name in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
         try:
             lib = ctypes.CDLL(str(lib_dir / name))
-            trsm, gemm, potrf = lib.dtrsm_, lib.dgemm_, lib.dpotrf_
-            break
+            fs = tuple(getattr(lib, n) for n in names)
         except (OSError, AttributeError):
             continue
-    else:
+        for f in fs:
+            f.restype = None
+        return fs
+    return None
+
+
+@functools.cache
+def _torch_blas():
+    """f(M, blocks) -> info: the blocked envelope factorisation in place on a contiguous
+    float64 (n, n) tensor, by dtrsm, dgemm and dpotrf from torch's CPU library; None where
+    they are not exported or do not give torch's factor of a test matrix to rounding."""
+    routines = torch_cpu_routines("dtrsm_", "dgemm_", "dpotrf_")
+    if routines is None:
         return None
-    for f in (trsm, gemm, potrf):
-        f.restype = None
+    trsm, gemm, potrf = routines
     # the integers as 64-bit zeros with the value in their low bytes: right for the 32-bit
     # (LP64) and 64-bit (ILP64) interfaces alike on a little-endian machine
     ref = ctypes.byref

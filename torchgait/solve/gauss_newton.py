@@ -32,18 +32,16 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import sys
 import time
 import warnings
 from dataclasses import replace
-from pathlib import Path
 
 import torch
 
 from .. import cache
 from ..gait.problem import COST_TERMS, cat_variants, take_variants
 from .coloring import greedy_coloring
-from .envelope import EnvelopePlan, envelope_cholesky, envelope_order
+from .envelope import EnvelopePlan, envelope_cholesky, envelope_order, torch_cpu_routines
 from .jacobian import compressed_jacobian
 from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
 
@@ -111,19 +109,10 @@ def _torch_dpotrf():
     the MKL that torch links statically), as f(A) -> info factorising a contiguous float64
     (n, n) tensor in place (lower factor, column-major); None where it is not exported or
     does not give torch's factor on a test matrix."""
-    lib_dir = Path(torch.__file__).parent / "lib"
-    names = ("libtorch_cpu.so", "libtorch_cpu.dylib")
-    if sys.byteorder != "little":
+    routines = torch_cpu_routines("dpotrf_")
+    if routines is None:
         return None
-    for name in names:
-        try:
-            f = ctypes.CDLL(str(lib_dir / name)).dpotrf_
-            break
-        except (OSError, AttributeError):
-            continue
-    else:
-        return None
-    f.restype = None
+    (f,) = routines
 
     def potrf(A: torch.Tensor) -> int:
         # the integers as 64-bit zeros with the value in their low bytes: right for LAPACK's
@@ -373,6 +362,7 @@ class _LSQ:
         self.merit = _Merit(problem, settings)
         self.colors = None
         self._order = None
+        self._layouts: dict = {}
 
     def cost_residuals(self, sub, ev) -> torch.Tensor:
         """(B, M_c) residuals whose squares sum to the weighted cost / cost_scale."""
@@ -413,32 +403,22 @@ class _LSQ:
 
     def residual_of(self, sub, ev, lam, rho, clamp: bool = True, raw: bool = False):
         """`residual` from an Evaluation ev of sub."""
-        r = self.merit.residuals(ev)
-        sr = rho.sqrt()[:, None]
-        shifted = r + lam / rho[:, None]
-        if clamp:
-            shifted = torch.where(self.merit.eq, shifted, shifted.clamp(min=0))
-        F = torch.cat([self.cost_residuals(sub, ev), shifted * sr], 1)
+        F, r, _ = self.rows_from_raw(torch.cat(self.raw_blocks(sub, ev), 1), lam, rho, clamp)
         return (F, r) if raw else F
 
-    def raw_rows(self, sub, ev) -> torch.Tensor:
-        """(B, M) F's rows before the constraint rows' scaling: the cost rows as F has them,
-        then every constraint family's residuals as the problem gives them (in the merit's
-        order, not divided by their tolerances). F is `rows_from_raw` of them."""
-        return torch.cat(self.raw_blocks(sub, ev), 1)
-
     def raw_blocks(self, sub, ev) -> tuple:
-        """`raw_rows` as the tuple of its blocks, (B, M_i) each: the cost rows, then one
-        block per constraint family."""
+        """F's rows before the constraint rows' scaling, block by block, (B, M_i) each: the
+        cost rows as F has them, then every constraint family's residuals as the problem
+        gives them (in the merit's order, not divided by their tolerances)."""
         if self.merit.names is None:
             self.merit._layout(ev)
         return (self.cost_residuals(sub, ev), *(ev.residuals[k] for k in self.merit.names))
 
     def rows_from_raw(self, raw, lam, rho, clamp: bool = True):
-        """F (B, M) from `raw_rows` (B, M), by the operations `residual_of` makes (the same
-        values to the bit), and (B, R) bool or None: the constraint rows whose derivative
-        F keeps (None: all of them; with clamp, the equalities and the inequality rows at
-        or above their clamp, where clamp(min=0)'s derivative is 1)."""
+        """F (B, M) from the concatenated `raw_blocks` (B, M), with r (B, R), the normalised
+        constraint residuals, and keep (B, R) bool or None: the constraint rows whose
+        derivative F keeps (None: all of them; with clamp, the equalities and the
+        inequality rows at or above their clamp, where clamp(min=0)'s derivative is 1)."""
         nc = raw.shape[1] - self.merit.tol.shape[0]
         r = raw[:, nc:] / self.merit.tol
         sr = rho.sqrt()[:, None]
@@ -447,7 +427,7 @@ class _LSQ:
         if clamp:
             keep = self.merit.eq | (shifted >= 0)
             shifted = torch.where(self.merit.eq, shifted, shifted.clamp(min=0))
-        return torch.cat([raw[:, :nc], shifted * sr], 1), keep
+        return torch.cat([raw[:, :nc], shifted * sr], 1), r, keep
 
     def always_active(self, n_rows: int) -> torch.Tensor:
         """(M,) bool: the rows whose square always enters F (cost rows and equalities)."""
@@ -494,28 +474,14 @@ class _LSQ:
         active = [rows[t] for t in COST_TERMS if sub.settings.cost_weights.get(t, 0)]
         return torch.cat([pat[r] for r in active] + [pat[n_cost:]], 0)
 
-    def _compressed(self, sub, x, lam, rho, clamp: bool = True, primal=None
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """F (B, M) and the column-compressed Jacobian Jc (K, B, M), one row per colour;
-        primal: the body at x (`compressed_jacobian`), or None."""
-        raw, Jr = self._compressed_raw(sub, x, lam, rho, primal)
-        raw, Jr = torch.cat(raw, 1), torch.cat(Jr, -1)
-        F, keep = self.rows_from_raw(raw, lam, rho, clamp)
-        nc = raw.shape[1] - self.merit.tol.shape[0]
-        con = (Jr[..., nc:] / self.merit.tol) * rho.sqrt()[:, None]
-        if keep is not None:
-            con = torch.where(keep, con, torch.zeros_like(con))
-        return F, torch.cat([Jr[..., :nc], con], -1)
-
     def _compressed_raw(self, sub, x, lam, rho, primal=None):
         """`raw_blocks` at x and their column-compressed Jacobians, block by block: two
-        tuples of (B, M_i) and (K, B, M_i) (concatenated, `raw_rows` (B, M) and (K, B, M);
-        `_sparse_chunk` gathers the pattern's entries from each block, without the
-        concatenation of the whole compressed Jacobian).
+        tuples of (B, M_i) and (K, B, M_i); `_sparse_chunk` gathers the pattern's entries
+        from each block, without the concatenation of the whole compressed Jacobian.
 
         The constraint rows' scaling (1 / tolerance, sqrt(rho), the clamp's 0 / 1) is a
-        factor per row, applied to the Jacobian's entries afterwards (`_compressed`,
-        `_sparse_chunk`) by the operations the forward mode makes through `residual_of`,
+        factor per row, applied to the Jacobian's entries afterwards (`_sparse_chunk`) by
+        the operations the forward mode makes through `residual_of`,
         so the entries are the same to the bit; formed through `residual_of` the forward
         mode makes those passes over the whole compressed Jacobian (134 x 6415 on the
         level walk, 7 MB each) where only its pattern's 108k entries are needed."""
@@ -573,18 +539,17 @@ class _LSQ:
 
     def factor(self, JtJ: torch.Tensor, damp: torch.Tensor) -> tuple[torch.Tensor, int]:
         """The Cholesky factor of JtJ + diag(damp) for a normal matrix of `ordered`
-        Jacobians: `envelope_cholesky` in the factor's order, or `damped_cholesky`."""
+        Jacobians: JtJ (n, n), damp (n,) -> (L (n, n), info) by `envelope_cholesky` in the
+        factor's order, or `damped_cholesky`."""
         o = self._ordering()
         if o is None:
             return damped_cholesky(JtJ, damp)
         return envelope_cholesky(JtJ, damp, o["plan"])
 
-    def jacobian(self, sub, x, lam, rho) -> tuple[torch.Tensor, torch.Tensor]:
-        """F (B, M) and the dense J (B, M, n) at x (B, n)."""
-        F, Jc = self._compressed(sub, x, lam, rho)
-        # decompress: J[b, m, c] = Jc[colour(c), b, m] where the pattern allows it
-        J = Jc[self.colors].permute(1, 2, 0) * self.pattern.to(x.dtype)[None]
-        return F, J
+    def jacobian(self, sub, x, lam, rho, clamp: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """F (B, M) and the dense J (B, M, n) at x (B, n): `sparse_jacobian` made dense."""
+        F, Js = self.sparse_jacobian(sub, x, lam, rho, clamp)
+        return F, torch.stack([J.to_dense() for J in Js])
 
     def sparse_jacobian(self, sub, x, lam, rho, clamp: bool = True, primal=None):
         """F (B, M) and, per variant, J (M, n) as a coalesced sparse COO tensor; clamp as in
@@ -610,25 +575,30 @@ class _LSQ:
             Js += j
         return torch.cat(F), Js
 
+    def _entry_layout(self, widths: tuple) -> tuple:
+        """For raw blocks of these row counts: per block (lo, hi, start), its rows
+        [start, start + width) and its entries lo:hi of the pattern's row-major layout; con
+        (nnz_c,), the constraint rows' entries, and rc (nnz_c,) their constraint rows.
+        Cached per widths."""
+        if widths not in self._layouts:
+            r = self.nz_rows
+            starts = [sum(widths[:i]) for i in range(len(widths) + 1)]
+            bounds = torch.searchsorted(r, torch.tensor(starts, device=r.device)).tolist()
+            spans = [(bounds[i], bounds[i + 1], starts[i]) for i in range(len(widths))]
+            con = (r >= widths[0]).nonzero().flatten()
+            self._layouts[widths] = (spans, con, r[con] - widths[0])
+        return self._layouts[widths]
+
     def _sparse_chunk(self, sub, x, lam, rho, clamp: bool, primal=None):
         blocks, Jb = self._compressed_raw(sub, x, lam, rho, primal)
-        raw = torch.cat(blocks, 1)
-        F, keep = self.rows_from_raw(raw, lam, rho, clamp)
+        F, _, keep = self.rows_from_raw(torch.cat(blocks, 1), lam, rho, clamp)
         r, c = self.nz_rows, self.nz_cols
-        # the pattern's entries (row-major) block by block: the rows of block i are
-        # [start_i, start_i + M_i), its entries the range of r between them
-        vals, start = [], 0
-        for J in Jb:
-            lo, hi = torch.searchsorted(r, torch.tensor([start, start + J.shape[-1]],
-                                                        device=r.device)).tolist()
-            vals.append(J[self.colors[c[lo:hi]], :, r[lo:hi] - start])  # (nnz_i, B)
-            start += J.shape[-1]
-        vals = torch.cat(vals)                                   # (nnz, B)
-        # the constraint rows' entries scaled as `_compressed` scales them (per entry the
-        # same operations, so the same bits)
-        nc = raw.shape[1] - self.merit.tol.shape[0]
-        con = (r >= nc).nonzero().flatten()
-        rc = r[con] - nc
+        spans, con, rc = self._entry_layout(tuple(b.shape[1] for b in blocks))
+        # the pattern's entries block by block, (nnz, B)
+        vals = torch.cat([J[self.colors[c[lo:hi]], :, r[lo:hi] - start]
+                          for J, (lo, hi, start) in zip(Jb, spans, strict=True)])
+        # the constraint rows' entries scaled by the operations the forward mode through
+        # `residual_of` makes per entry (so the same bits)
         v = (vals[con] / self.merit.tol[rc][:, None]) * rho.sqrt()[None, :]
         if keep is not None:
             v = torch.where(keep[:, rc].t(), v, torch.zeros_like(v))
