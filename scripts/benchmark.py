@@ -145,12 +145,12 @@ def _sync(device):
 
 
 def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1,
-                    descent_target=None, lm_factor=None):
+                    descent_target=None, lm_factor=None, lm_row_scale=None):
     """One batched solve from the initial guess, or along chains where the variants' configs
     set solver.continuation (torchgait.api.solve_chains); returns a dict of its measurements.
     workers > 1: the batch on that many CPU processes (torchgait.api.solve_in_processes;
     the wall time includes starting them). descent_target: solver.descent_target, lm_factor:
-    solver.lm_factor (None: the config's)."""
+    solver.lm_factor, lm_row_scale: solver.lm_row_scale (None: the config's)."""
     from torchgait.api import (
         build_problem,
         continuation_chains,
@@ -169,6 +169,8 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1,
         s = replace(s, descent_target=descent_target)
     if lm_factor is not None:
         s = replace(s, lm_factor=lm_factor)
+    if lm_row_scale is not None:
+        s = replace(s, lm_row_scale=lm_row_scale)
     axis = variants[0].config.solver.continuation
     started = None
     if axis is not None and len(variants) > 1:
@@ -199,7 +201,8 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1,
                 variants=[v.name for v in variants],
                 peak_mib=mem.peak_mib, workers=workers if len(variants) > 1 else 1,
                 settings=dict(inner=s.inner, max_evals=s.max_evals, max_iter=s.max_iter,
-                              descent_target=s.descent_target, lm_factor=s.lm_factor),
+                              descent_target=s.descent_target, lm_factor=s.lm_factor,
+                              lm_row_scale=s.lm_row_scale),
                 **({} if started is None else dict(continuation=axis, started_from=started)))
 
 
@@ -351,7 +354,10 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
             f"{info['descent_target']:g} (solver.descent_target; the peers' stop is their own)."
             if info.get("descent_target") else "")
          + (f" torchgait factorised its normal matrices with solver.lm_factor = "
-            f"`{info['lm_factor']}`." if info.get("lm_factor") else ""), "",
+            f"`{info['lm_factor']}`." if info.get("lm_factor") else "")
+         + (f" torchgait weighted the constraint rows of its solves without a cost with "
+            f"solver.lm_row_scale = {info['lm_row_scale']:g}."
+            if info.get("lm_row_scale") is not None else ""), "",
          "## torchgait, batched", "",
          "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
          "evaluations (median / max) | worst viol. (median / max) | conv. | cost | peak MiB "
@@ -529,6 +535,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lm-factor", default=None, choices=["envelope", "dense"],
                     help="torchgait's solver.lm_factor: how the LM factorises its normal "
                          "matrices (default: the config's)")
+    ap.add_argument("--lm-row-scale", type=float, default=None,
+                    help="torchgait's solver.lm_row_scale: the weights of the constraint rows "
+                         "in the LM's solves without a cost (0: off; default: the config's)")
     ap.add_argument("--tiny", action="store_true", help="a one-step problem (smoke test)")
     ap.add_argument("--config", default=str(ROOT / "configs" / "level.yaml"))
     ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
@@ -552,6 +561,9 @@ def main(argv=None) -> int:
                                                 and args.descent_target >= 0):
         ap.error(f"--descent-target {args.descent_target!r}: allowed a finite number >= 0 "
                  "(0: no target)")
+    if args.lm_row_scale is not None and not (math.isfinite(args.lm_row_scale)
+                                              and args.lm_row_scale >= 0):
+        ap.error(f"--lm-row-scale {args.lm_row_scale!r}: allowed a finite number >= 0 (0: off)")
     if args.peers == ["none"]:
         args.peers = []
     for d in args.dtype:
@@ -594,7 +606,7 @@ def main(argv=None) -> int:
             for k in range(n_rep):
                 runs.append(torchgait_solve(vs, _DTYPES[dn], device, args.max_evals, args.max_iter,
                                             args.workers, args.descent_target,
-                                            args.lm_factor))
+                                            args.lm_factor, args.lm_row_scale))
                 r = runs[-1]
                 print(f"torchgait {problem} {dn} B={B:3d} repeat {k}: {r['wall_s']:7.1f} s "
                       f"({r['per_gait_s']:6.2f} s/gait), converged {r['converged']}/{B}, "
@@ -646,7 +658,7 @@ def main(argv=None) -> int:
                 peer_variants=len(pvs), peer_B=peer_B, peer_max_iter=args.peer_max_iter,
                 peer_max_time=args.peer_max_time, total_s=time.perf_counter() - t_all,
                 continuation=args.continuation or None, descent_target=args.descent_target,
-                lm_factor=args.lm_factor,
+                lm_factor=args.lm_factor, lm_row_scale=args.lm_row_scale,
                 peer_cold_share=None if chains is None else len(chains) / peer_B,
                 defaults=dict(vars(SolverSettings())), pattern_cache=pattern_cache,
                 **_versions(),

@@ -1,5 +1,7 @@
 """config -> problem -> Solution, and warm starts from a results.npz."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -120,7 +122,11 @@ def test_descent_phase_lowers_the_cost_within_every_tolerance_and_batched_equals
     """The descent phase after the feasibility phase: on a one-step walk (three segments per
     stage) on the level and the 0.15 incline it lowers each variant's cost at least
     fivefold (1.5e-3 -> 3.9e-9 and 4.1e-4 -> 6.1e-5 when written), keeps every family
-    within tolerance and the status `converged`, and solves each variant as it would alone."""
+    within tolerance and the status `converged`, and solves each variant as it would alone.
+    With the feasibility phase's rows unweighted (lm_row_scale 0), as when it was written:
+    from the weighted phase's motion (the default) the incline's descent lowers its cost
+    from 6.5e-3 to 4.5e-3 only, above the full phase's 4.3e-3 (docs/benchmark_notes.md,
+    the last section, has what the weights do to the costs)."""
     from torchgait.api import solve_phases
     from torchgait.gait.problem import ProblemSettings
     from torchgait.model import load_skeleton
@@ -129,14 +135,15 @@ def test_descent_phase_lowers_the_cost_within_every_tolerance_and_batched_equals
     P = _small_problem(load_skeleton(), slopes=(0.0, 0.15),
                       settings=ProblemSettings(segments_per_stage=3, samples_per_segment=1))
     x0 = initial_guess(P)
-    off = solve_phases(P, x0, SolverSettings(descent_cycles=0))
-    on = solve_phases(P, x0, SolverSettings())
+    s = SolverSettings(lm_row_scale=0.0)
+    off = solve_phases(P, x0, replace(s, descent_cycles=0))
+    on = solve_phases(P, x0, s)
     assert off.status == on.status == ["converged", "converged"]
     assert (on.cost < 0.2 * off.cost).all(), (on.cost, off.cost)
     for k, v in on.violation.items():
         assert float(v.max()) <= P.settings.tol(k), k
     assert (on.iterations > off.iterations).all()
-    alone = solve_phases(P.select([1]), x0[1:], SolverSettings())     # the incline alone
+    alone = solve_phases(P.select([1]), x0[1:], s)     # the incline alone
     assert torch.equal(alone.x[0], on.x[1]) and alone.status[0] == on.status[1]
     assert int(alone.iterations[0]) == int(on.iterations[1])
 

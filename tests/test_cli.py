@@ -151,11 +151,11 @@ def test_solve_on_worker_processes_writes_every_variant_as_one_process(tmp_path,
 
 def test_solve_with_continuation_writes_every_variant_and_where_it_started(tmp_path, capsys):
     """solver.continuation: the sweep in one batch of chains, whatever run.batch_size; each
-    variant written with `started_from` (the guess here: no variant converges in 6
+    variant written with `started_from` (the guess here: no variant converges in 3
     iterations, and a chain's next variant starts from a converged one only)."""
     cfg = _tiny_config(tmp_path, "{gif: false, plots: false, usd: none}",
                        "{slope: [0.0, 0.1], stature: [1.6, 1.9]}",
-                       "{max_evals: 6, max_inner: 3, max_iter: 6, continuation: slope}")
+                       "{max_evals: 3, max_inner: 3, max_iter: 3, continuation: slope}")
     code, _, err = run(capsys, "solve", str(cfg), "--out", str(tmp_path / "c"),
                        "--batch-size", "1")
     assert code == 1 and "2 chain(s) along slope" in err

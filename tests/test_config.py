@@ -182,6 +182,8 @@ BAD = {
     "unknown lm jacobian": ({"solver": {"lm_jacobian": "reverse"}},
                             ["solver.lm_jacobian = 'reverse'",
                              "must be one of 'pointwise', 'colours', 'direct'"]),
+    "negative row scale": ({"solver": {"lm_row_scale": -1}},
+                           ["solver.lm_row_scale = -1", ">= 0"]),
     "negative geodesic": ({"solver": {"lm_geodesic": -0.5}},
                           ["solver.lm_geodesic = -0.5", ">= 0"]),
     "jacobian reuse 1": ({"solver": {"lm_reuse": 1}}, ["solver.lm_reuse = 1", ">= 0 and < 1"]),

@@ -269,3 +269,41 @@ def test_the_jacobian_from_the_raw_rows_is_the_forward_mode_through_the_residual
         shifted = r + lam / rho[:, None]
         ineq = ~lsq.merit.eq
         assert bool((shifted[:, ineq] > 0).any()) and bool((shifted[:, ineq] < 0).any())
+
+
+@pytest.mark.parametrize("clamp", [False, True])
+def test_the_weighted_rows_jacobian_is_the_forward_mode_through_the_weighted_residual(clamp):
+    """With the constraint rows weighted (w, as `solver.lm_row_scale` gives them in a solve
+    without a cost), the sparse Jacobian is the forward mode through `residual_of(..., w=w)`
+    and F is that residual, to the bit; and a Jacobian formed with weights 1 and weighted
+    afterwards (`_weighted_rows`, the solver's first Jacobian of a variant) is the same."""
+    from torchgait.solve.gauss_newton import _LSQ, _weighted_rows, row_weights
+    from torchgait.solve.jacobian import compressed_jacobian
+    from torchgait.solve.penalty import SolverSettings
+
+    P = small_problem(load_skeleton(), slopes=(0.0, 0.2))
+    g = torch.Generator().manual_seed(3)
+    x = initial_guess(P) + 0.01 * torch.randn(P.B, P.n_var, generator=g, dtype=torch.float64)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(P.B, dtype=torch.bool))
+    lam = torch.randn(r.shape, generator=g, dtype=torch.float64)
+    rho = torch.tensor([10.0, 3.0], dtype=torch.float64)
+    F1, J1 = lsq.sparse_jacobian(P, x, lam, rho, clamp=clamp, w=torch.ones_like(r))
+    nc = F1.shape[1] - r.shape[1]
+    w = torch.stack([row_weights(J1[b], float(rho[b]), nc, 1e3) for b in range(P.B)])
+    assert bool((w < 1).any()) and bool((w == 1).any())
+    F, Js = lsq.sparse_jacobian(P, x, lam, rho, clamp=clamp, w=w)
+    n = x.shape[1]
+    seeds = torch.zeros(lsq.n_colors, n, dtype=x.dtype)
+    seeds[lsq.colors, torch.arange(n)] = 1.0
+    F0, Jc0 = compressed_jacobian(P, x, seeds,
+                                  lambda ev: lsq.residual_of(P, ev, lam, rho, clamp, w=w),
+                                  SolverSettings().lm_jacobian)
+    assert torch.equal(F, F0)
+    assert torch.equal(F, lsq.residual(P, x, lam, rho, clamp, w=w))
+    want = Jc0[lsq.colors[lsq.nz_cols], :, lsq.nz_rows]
+    for b in range(P.B):
+        assert torch.equal(Js[b].values(), want[:, b])
+        Fb, Jb = _weighted_rows(F1[b], J1[b], w[b])
+        assert torch.equal(Fb, F[b]) and torch.equal(Jb.values(), Js[b].values())
+        assert torch.equal(Jb.indices(), Js[b].indices())

@@ -2,6 +2,7 @@
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
@@ -16,6 +17,7 @@ from torchgait.solve.gauss_newton import (
     _line_min,
     damping_scale,
     gain_damping_update,
+    row_weights,
     solve_batch_lm,
 )
 from torchgait.solve.lbfgs import History, armijo_search
@@ -110,12 +112,14 @@ def test_violation_falls_by_orders_of_magnitude(skel, inner):
     assert res.status[0] in ("converged", "max_iter", "infeasible")
 
 
-@pytest.mark.parametrize("inner", ["lm", "lm_active_set", "lbfgs"])
+@pytest.mark.parametrize("inner", ["lm", "lm_active_set", "lm_rows", "lbfgs"])
 def test_batched_equals_alone(skel, inner):
+    # lm_rows: without a cost, so the constraint rows are weighted (each variant's own weights)
     run = solve_batch if inner == "lbfgs" else solve_batch_lm
     settings = SolverSettings(max_evals=60 if inner == "lbfgs" else 30, max_inner=10,
-                              lm_step="active_set" if inner == "lm_active_set" else "hinge")
-    P = small_problem(skel, slopes=(0.0, 0.15))
+                              lm_step="hinge" if inner == "lm" else "active_set")
+    P = small_problem(skel, slopes=(0.0, 0.15),
+                      settings=replace(SMALL, cost_weights={}) if inner == "lm_rows" else SMALL)
     x0 = initial_guess(P)
     both = run(P, x0, settings)
     for b in range(2):
@@ -209,6 +213,8 @@ def test_settings_are_validated():
         SolverSettings(lm_step="newton")
     with pytest.raises(ValueError, match="lm_jacobian = 'reverse'"):
         SolverSettings(lm_jacobian="reverse")
+    with pytest.raises(ValueError, match="lm_row_scale = -1.0: must be a finite number >= 0"):
+        SolverSettings(lm_row_scale=-1.0)
     with pytest.raises(ValueError, match="lm_geodesic = -0.5: must be >= 0"):
         SolverSettings(lm_geodesic=-0.5)
     with pytest.raises(ValueError, match="lm_damping = 'levenberg': allowed 'adaptive'"):
@@ -242,6 +248,71 @@ def test_damping_scale(dtype):
     assert ad.dtype == dtype and ad.shape == diag.shape
 
 
+def test_row_weights_scale_the_stiff_rows_by_the_square_root():
+    """`row_weights`: min(1, sqrt(scale / |dr_i/dx|_inf)) per constraint row, from a Jacobian
+    of F = [cost rows, sqrt(rho) (r + lambda / rho)] (rho divided out, the cost rows left
+    out); 1 for a row without derivative."""
+    rho = 4.0
+    # two cost rows, then four constraint rows whose largest |dr/dx| are 1e6, 1e4, 10, 0
+    # (the cost rows' entries are large, and must not count)
+    dense = torch.tensor([[5e9, 0.0, 0.0],
+                          [0.0, 7e9, 0.0],
+                          [-1e6, 3e5, 0.0],
+                          [0.0, 2e3, -1e4],
+                          [10.0, 0.0, 0.0],
+                          [0.0, 0.0, 0.0]], dtype=torch.float64)
+    dense[2:] *= math.sqrt(rho)
+    w = row_weights(dense.to_sparse(), rho, n_cost=2, scale=1e4)
+    torch.testing.assert_close(w, torch.tensor([0.1, 1.0, 1.0, 1.0], dtype=torch.float64),
+                               rtol=1e-15, atol=0)
+    w = row_weights(dense.to_sparse(), rho, n_cost=2, scale=100.0)
+    torch.testing.assert_close(w, torch.tensor([1e-2, 0.1, 1.0, 1.0], dtype=torch.float64),
+                               rtol=1e-15, atol=0)
+    assert row_weights(dense.float().to_sparse(), rho, 2, 1e4).dtype == torch.float32
+
+
+def test_row_weights_leave_solves_with_a_cost_alone(skel):
+    """The rows are weighted in a solve without a cost only: with the cost (the full phase),
+    lm_row_scale changes nothing, to the bit; without it, it changes the path."""
+    P = small_problem(skel)
+    x0 = initial_guess(P)
+    s = SolverSettings(max_iter=8)
+    a = solve_batch_lm(P, x0, s)
+    b = solve_batch_lm(P, x0, replace(s, lm_row_scale=0.0))
+    assert torch.equal(a.x, b.x)
+    Pf = small_problem(skel, settings=replace(SMALL, cost_weights={}))
+    a = solve_batch_lm(Pf, x0, s)
+    b = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=0.0))
+    assert not torch.equal(a.x, b.x)
+
+
+def test_row_weights_halve_the_level_walks_feasibility_phase():
+    """The paper's level walk (configs/level.yaml), its feasibility phase from the guess:
+    with the rows weighted (lm_row_scale 1e4, the default) it converges in under half the
+    LM iterations it takes with the rows as their tolerances scale them (lm_row_scale 0):
+    14 against 46 at the commit that brought the weights, where the unweighted path sits
+    25 iterations at three contact heights of 1.5 tolerances. Over the three walks and the
+    12 sweep variants, 235 against 722 iterations in all (docs/benchmark_notes.md).
+    On small problems without that stall the weights do not pay: the one-step walk on
+    three slopes, 2 or 4 segments per stage, took 103 against 76 and 65 against 29
+    iterations. A path's length follows its rounding; if this trips after a change of
+    rounding, re-measure the walks and the sweep."""
+    from torchgait.api import _phase_problem, build_problem, solver_settings
+    from torchgait.config import expand_variants, load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "level.yaml")
+    P = build_problem(expand_variants(cfg))
+    x0 = initial_guess(P)
+    Pf = _phase_problem(P, cost_weights={})
+    s = solver_settings(cfg)
+    its = {}
+    for scale in (0.0, 1e4):
+        res = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=scale))
+        assert res.status == ["converged"], scale
+        its[scale] = int(res.iterations[0])
+    assert its[1e4] <= 0.5 * its[0.0], its
+
+
 def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
     """Every family, no cost (the feasibility phase), on a one-step walk with two segments
     per stage on three slopes: the adaptive damping converges every variant in fewer LM
@@ -252,7 +323,9 @@ def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
     largest entry. If this trips after such a change, re-measure the paper's walks.
     Measured with the dense factorisation (lm_factor "dense"): 73 against 185 at 940325d;
     the envelope factorisation's rounding gives 104 against 111 (60 / 34 / 10 against
-    53 / 47 / 11), the first variant's path lengthened by its rounding alone."""
+    53 / 47 / 11), the first variant's path lengthened by its rounding alone. With the
+    constraint rows unweighted (lm_row_scale 0), as when it was written: a claim about
+    the damping's scaling of the tolerance-scaled rows."""
     P = small_problem(skel, slopes=(0.0, 0.15, 0.3),
                       settings=ProblemSettings(segments_per_stage=2, samples_per_segment=1,
                                                cost_weights={}))
@@ -260,7 +333,7 @@ def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
     its = {}
     for mode in ("marquardt", "adaptive"):
         res = solve_batch_lm(P, x0, SolverSettings(lm_damping=mode, max_iter=100,
-                                                   lm_factor="dense"))
+                                                   lm_factor="dense", lm_row_scale=0.0))
         assert res.status == ["converged"] * 3, mode
         its[mode] = res.iterations
     assert int(its["adaptive"].sum()) <= 0.85 * int(its["marquardt"].sum())

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import math
 import time
 import warnings
 from dataclasses import replace
@@ -385,25 +386,27 @@ class _LSQ:
             out.append((w["total_time"] * ev.stage_durations.sum(-1, keepdim=True) / cs).sqrt())
         return torch.cat(out, 1) if out else ev.t[:, :0]
 
-    def residual(self, sub, x, lam, rho, clamp: bool = True, raw: bool = False):
+    def residual(self, sub, x, lam, rho, clamp: bool = True, raw: bool = False, w=None):
         """F (B, M) at x (B, n) with multipliers lam (B, R) and weights rho (B,).
 
         clamp=False leaves the inequality rows unclamped (sqrt(rho) (r + lambda/rho)), the
         linearisation the active-set step needs. raw=True returns (F, r) with the
-        normalised constraint residuals r (B, R) too.
+        normalised constraint residuals r (B, R) too. w: None, or (B, R) weights of the
+        constraint rows (`row_weights`), each row times its weight.
         """
-        return self.residual_of(sub, sub.evaluate(x), lam, rho, clamp, raw)
+        return self.residual_of(sub, sub.evaluate(x), lam, rho, clamp, raw, w)
 
-    def trial(self, sub, x, lam, rho, clamp: bool = True):
+    def trial(self, sub, x, lam, rho, clamp: bool = True, w=None):
         """`residual`(..., raw=True) and the body there: (F (B, M), r (B, R), (BodyPieces,
         Kinematics) of sub.evaluate(x)), which a Jacobian at x can take (`sparse_jacobian`)."""
         ev = sub.evaluate(x)
-        F, r = self.residual_of(sub, ev, lam, rho, clamp, raw=True)
+        F, r = self.residual_of(sub, ev, lam, rho, clamp, raw=True, w=w)
         return F, r, (ev.body, ev.kin)
 
-    def residual_of(self, sub, ev, lam, rho, clamp: bool = True, raw: bool = False):
+    def residual_of(self, sub, ev, lam, rho, clamp: bool = True, raw: bool = False, w=None):
         """`residual` from an Evaluation ev of sub."""
-        F, r, _ = self.rows_from_raw(torch.cat(self.raw_blocks(sub, ev), 1), lam, rho, clamp)
+        F, r, _ = self.rows_from_raw(torch.cat(self.raw_blocks(sub, ev), 1), lam, rho, clamp,
+                                     w)
         return (F, r) if raw else F
 
     def raw_blocks(self, sub, ev) -> tuple:
@@ -414,11 +417,12 @@ class _LSQ:
             self.merit._layout(ev)
         return (self.cost_residuals(sub, ev), *(ev.residuals[k] for k in self.merit.names))
 
-    def rows_from_raw(self, raw, lam, rho, clamp: bool = True):
+    def rows_from_raw(self, raw, lam, rho, clamp: bool = True, w=None):
         """F (B, M) from the concatenated `raw_blocks` (B, M), with r (B, R), the normalised
         constraint residuals, and keep (B, R) bool or None: the constraint rows whose
         derivative F keeps (None: all of them; with clamp, the equalities and the
-        inequality rows at or above their clamp, where clamp(min=0)'s derivative is 1)."""
+        inequality rows at or above their clamp, where clamp(min=0)'s derivative is 1).
+        w: None or (B, R), the constraint rows' weights (`residual`)."""
         nc = raw.shape[1] - self.merit.tol.shape[0]
         r = raw[:, nc:] / self.merit.tol
         sr = rho.sqrt()[:, None]
@@ -427,7 +431,8 @@ class _LSQ:
         if clamp:
             keep = self.merit.eq | (shifted >= 0)
             shifted = torch.where(self.merit.eq, shifted, shifted.clamp(min=0))
-        return torch.cat([raw[:, :nc], shifted * sr], 1), r, keep
+        rows = shifted * sr if w is None else (shifted * sr) * w
+        return torch.cat([raw[:, :nc], rows], 1), r, keep
 
     def always_active(self, n_rows: int) -> torch.Tensor:
         """(M,) bool: the rows whose square always enters F (cost rows and equalities)."""
@@ -551,9 +556,9 @@ class _LSQ:
         F, Js = self.sparse_jacobian(sub, x, lam, rho, clamp)
         return F, torch.stack([J.to_dense() for J in Js])
 
-    def sparse_jacobian(self, sub, x, lam, rho, clamp: bool = True, primal=None):
-        """F (B, M) and, per variant, J (M, n) as a coalesced sparse COO tensor; clamp as in
-        `residual`. J has under 1 % nonzeros. primal: None, or per variant None or the
+    def sparse_jacobian(self, sub, x, lam, rho, clamp: bool = True, primal=None, w=None):
+        """F (B, M) and, per variant, J (M, n) as a coalesced sparse COO tensor; clamp and w
+        as in `residual`. J has under 1 % nonzeros. primal: None, or per variant None or the
         (BodyPieces, Kinematics) of one variant's evaluation at its x (`trial`'s third
         value, taken with problem.take_variants): a chunk whose variants all have theirs
         takes the body from them instead of computing it again.
@@ -565,12 +570,13 @@ class _LSQ:
         B, c = x.shape[0], JACOBIAN_CHUNK
         primal = [None] * B if primal is None else list(primal)
         if B <= c:
-            return self._sparse_chunk(sub, x, lam, rho, clamp, _joined(primal))
+            return self._sparse_chunk(sub, x, lam, rho, clamp, _joined(primal), w)
         F, Js = [], []
         for i in range(0, B, c):
             f, j = self._sparse_chunk(sub.select(range(i, min(i + c, B))), x[i:i + c],
                                       lam[i:i + c], rho[i:i + c], clamp,
-                                      _joined(primal[i:i + c]))
+                                      _joined(primal[i:i + c]),
+                                      None if w is None else w[i:i + c])
             F.append(f)
             Js += j
         return torch.cat(F), Js
@@ -589,9 +595,9 @@ class _LSQ:
             self._layouts[widths] = (spans, con, r[con] - widths[0])
         return self._layouts[widths]
 
-    def _sparse_chunk(self, sub, x, lam, rho, clamp: bool, primal=None):
+    def _sparse_chunk(self, sub, x, lam, rho, clamp: bool, primal=None, w=None):
         blocks, Jb = self._compressed_raw(sub, x, lam, rho, primal)
-        F, _, keep = self.rows_from_raw(torch.cat(blocks, 1), lam, rho, clamp)
+        F, _, keep = self.rows_from_raw(torch.cat(blocks, 1), lam, rho, clamp, w)
         r, c = self.nz_rows, self.nz_cols
         spans, con, rc = self._entry_layout(tuple(b.shape[1] for b in blocks))
         # the pattern's entries block by block, (nnz, B)
@@ -600,6 +606,8 @@ class _LSQ:
         # the constraint rows' entries scaled by the operations the forward mode through
         # `residual_of` makes per entry (so the same bits)
         v = (vals[con] / self.merit.tol[rc][:, None]) * rho.sqrt()[None, :]
+        if w is not None:
+            v = v * w[:, rc].t()
         if keep is not None:
             v = torch.where(keep[:, rc].t(), v, torch.zeros_like(v))
         vals = vals.index_copy(0, con, v)
@@ -919,8 +927,44 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
         return lsq.to_x(torch.stack(steps)).to(x.dtype)
 
 
+def row_weights(J: torch.Tensor, rho: float, n_cost: int, scale: float) -> torch.Tensor:
+    """(R,) weights of the constraint rows of one variant's LM least squares (SolverSettings
+    .lm_row_scale): w_i = min(1, sqrt(scale / |dr_i/dx|_inf)), with r_i the row's residual
+    over its tolerance; 1 for a row whose derivative is zero.
+
+    J: (M, n) sparse COO, the Jacobian of F = [cost rows, sqrt(rho) (r + lambda / rho)]
+    without weights (its first n_cost rows are the cost's); rho: the weight it was formed
+    with.
+
+    Why: divided by their tolerances, the rows' gradients span four orders of magnitude
+    (level walk, inf-norms: the yaw moment's up to 1e9, the ZMP's, friction's and contact
+    slip's 1e4 to 1e5, the contact heights' 1e3), and the damping and the least-squares
+    compromise of the stiff rows then hold the soft ones: the feasibility phase of the
+    level walk sat 25 iterations at three contact heights of 1.5 mm, a step that fixes
+    them being damped away. Weights change the least squares but not its zero set, so a
+    solve without a cost (whose end is a zero residual within tolerance) may weight its
+    rows freely; the square root (half of full equilibration, in log scale) keeps the
+    stiff rows heavier than the soft ones, which full equilibration above scale did not
+    (docs/benchmark_notes.md)."""
+    ij, v = J.indices(), J.values()
+    rows = ij[0] >= n_cost
+    norm = torch.zeros(J.shape[0] - n_cost, dtype=v.dtype, device=v.device).scatter_reduce_(
+        0, ij[0, rows] - n_cost, v[rows].abs(), "amax") / math.sqrt(rho)
+    return torch.where(norm > scale, (scale / norm.clamp(min=1e-300)).sqrt(),
+                       torch.ones_like(norm))
+
+
+def _weighted_rows(F: torch.Tensor, J: torch.Tensor, w: torch.Tensor):
+    """F (M,) and J (M, n) sparse COO of one variant, formed with weights 1, with their
+    constraint rows (the last R) times w (R,): the same values as formed with w."""
+    wf = torch.cat([torch.ones(F.shape[0] - w.shape[0], dtype=w.dtype, device=w.device), w])
+    ij = J.indices()
+    return F * wf, torch.sparse_coo_tensor(ij, J.values() * wf[ij[0]], J.shape,
+                                           check_invariants=False, is_coalesced=True)
+
+
 def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, evals, ii,
-              h: float = 0.1):
+              h: float = 0.1, w=None):
     """v + a / 2 with the geodesic acceleration a of the LM step v (Transtrum and Sethna,
     "Improvements to the Levenberg-Marquardt algorithm for nonlinear least-squares
     minimization", 2012): a = -(J^T J + damp)^-1 J^T F_vv, F_vv the second directional
@@ -932,10 +976,12 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
     default: not worth threading the factor through for it).
 
     x, v: (b, n); Fu: (b, M) unclamped rows at x; Js: b sparse (M, n); JtJ (b, n, n) of the
-    rows active at x; damp (b, n). Returns (b, n).
+    rows active at x; damp (b, n); w: the constraint rows' weights (b, R) or None.
+    Returns (b, n).
     """
     with torch.no_grad():
-        Fh = lsq.residual(sub, x + (h * lsq.to_x(v)).to(x.dtype), lam, rho).to(v.dtype)
+        Fh = lsq.residual(sub, x + (h * lsq.to_x(v)).to(x.dtype), lam, rho,
+                          w=w).to(v.dtype)
     evals[ii] += todo.long()
     out = v.clone()
     for b in range(v.shape[0]):
@@ -974,6 +1020,12 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     x = x0.detach().clone()
     viol, r0, _ = merit.violation_at(x, all_rows)
     st = _State.start(viol, r0.shape[1], s)
+    # the constraint rows' weights (s.lm_row_scale, `row_weights`) in a solve without a
+    # cost: each variant's from its first Jacobian (W_set), then fixed for the solve
+    weighted = s.lm_row_scale > 0 and not any(
+        c != 0 for c in problem.settings.cost_weights.values())
+    W = torch.ones_like(r0) if weighted else None
+    W_set = torch.zeros(B, dtype=torch.bool, device=x0.device)
     vcur = viol.clone()     # (B,) worst violation / tolerance at each variant's iterate
     running = st.running
     mu = torch.full((B,), 1e-3, dtype=LINEAR_ALGEBRA_DTYPE, device=x0.device)
@@ -1010,7 +1062,15 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 fi = torch.tensor(fresh, device=x0.device)
                 Fu_f, Js_f = lsq.sparse_jacobian(merit.sub(fresh), x[fi], lam_eff()[fi],
                                                  st.rho[fi], clamp=not active_set,
-                                                 primal=[at_x[b] for b in fresh])
+                                                 primal=[at_x[b] for b in fresh],
+                                                 w=None if W is None else W[fi])
+                if W is not None:
+                    for j, b in enumerate(fresh):
+                        if not bool(W_set[b]):  # formed with weights 1: weighted now
+                            W[b] = row_weights(Js_f[j], float(st.rho[b]),
+                                               Fu_f.shape[1] - W.shape[1], s.lm_row_scale)
+                            W_set[b] = True
+                            Fu_f[j], Js_f[j] = _weighted_rows(Fu_f[j], Js_f[j], W[b])
                 for j, b in enumerate(fresh):
                     kept_J[b] = [lsq.ordered(_wide(Js_f[j])), None,
                                  Fu_f[j].to(LINEAR_ALGEBRA_DTYPE)]
@@ -1055,7 +1115,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             dx = torch.stack(steps)
             if s.lm_geodesic > 0:
                 dx = _geodesic(lsq, sub, x[ii], dx, Fu, Js, always, JtJ, m[:, None] * D,
-                               lam_eff()[ii], st.rho[ii], todo, s.lm_geodesic, evals, ii)
+                               lam_eff()[ii], st.rho[ii], todo, s.lm_geodesic, evals, ii,
+                               w=None if W is None else W[ii])
             # trust region in the (lever-scaled) variables: at most max_step per entry
             big = dx.abs().max(-1, keepdim=True).values
             dx = dx * (s.max_step / big.clamp(min=s.max_step))
@@ -1073,11 +1134,13 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                     # the unclamped rows too, for a chord step from this point; clamped
                     # as `residual` clamps them (an unclamped row times 0 or 1)
                     Fut, rt, body_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii],
-                                                clamp=not active_set)
+                                                clamp=not active_set,
+                                                w=None if W is None else W[ii])
                     Fut = Fut.to(LINEAR_ALGEBRA_DTYPE)
                     Ft = Fut * (always | (Fut > 0)) if active_set else Fut
                 else:
-                    Ft, rt, body_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii])
+                    Ft, rt, body_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii],
+                                               w=None if W is None else W[ii])
                     Ft = Ft.to(LINEAR_ALGEBRA_DTYPE)
             evals[ii] += todo.long()
             ft = (Ft * Ft).sum(-1)
@@ -1140,4 +1203,5 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     return _result(problem, x, st, iters, evals, t_start, log)
 
 
-__all__ = ["cost_tangent_steps", "damping_scale", "gain_damping_update", "solve_batch_lm"]
+__all__ = ["cost_tangent_steps", "damping_scale", "gain_damping_update", "row_weights",
+           "solve_batch_lm"]

@@ -93,6 +93,17 @@ class SolverSettings:
         Nielsen's update from each accepted step's gain ratio, actual over predicted decrease
         of the sum of squares, and growth by 2, 4, 8, ... over rejections in a row) or
         "fixed" (divided by 3 after every accepted step, multiplied by 4 after a rejection).
+    lm_row_scale: in the LM solves without a cost (the feasibility phase and the homotopy,
+        kinematic and polish phases: a zero residual within tolerance is their end), each
+        constraint row of the least squares is weighted by min(1, sqrt(lm_row_scale /
+        |dr_i/dx|_inf)), r_i the row's residual over its tolerance, from the variant's first
+        Jacobian of the solve (gauss_newton.py `row_weights`): the yaw moment's rows, whose
+        gradients reach 1e9, no longer damp away the steps of the contact rows (1e3). The
+        feasible set is the same; the convergence test and the multipliers' updates see the
+        unweighted residuals. 1e4 (the default) took the feasibility phases of the three
+        walks and the 12 sweep variants from 722 to 235 LM iterations in all; 0: off (every
+        row as its tolerance scales it). The solves with a cost (full phase, descent)
+        are not weighted.
     lm_geodesic: > 0 adds the geodesic acceleration to each LM trial step where its size
         relative to the step is at most this (Transtrum and Sethna's alpha, e.g. 0.75);
         0 (the default) leaves the step as it is.
@@ -170,6 +181,7 @@ class SolverSettings:
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
     lm_damping_update: str = "gain"
+    lm_row_scale: float = 1e4
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
     descent_cycles: int = 8
@@ -211,6 +223,9 @@ class SolverSettings:
         if not (math.isfinite(self.descent_target) and self.descent_target >= 0):
             raise ValueError(f"descent_target = {self.descent_target!r}: must be a finite "
                              "number >= 0 (0: off)")
+        if not (math.isfinite(self.lm_row_scale) and self.lm_row_scale >= 0):
+            raise ValueError(f"lm_row_scale = {self.lm_row_scale!r}: must be a finite number "
+                             ">= 0 (0: off)")
         if not self.lm_geodesic >= 0:
             raise ValueError(f"lm_geodesic = {self.lm_geodesic!r}: must be >= 0 (0: off)")
         if not 0 <= self.lm_reuse < 1:
