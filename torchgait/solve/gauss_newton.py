@@ -936,12 +936,13 @@ def row_weights(J: torch.Tensor, rho: float, n_cost: int, scale: float) -> torch
     without weights (its first n_cost rows are the cost's); rho: the weight it was formed
     with.
 
-    Why: divided by their tolerances, the rows' gradients span four orders of magnitude
-    (level walk, inf-norms: the yaw moment's up to 1e9, the ZMP's, friction's and contact
-    slip's 1e4 to 1e5, the contact heights' 1e3), and the damping and the least-squares
-    compromise of the stiff rows then hold the soft ones: the feasibility phase of the
-    level walk sat 25 iterations at three contact heights of 1.5 mm, a step that fixes
-    them being damped away. Weights change the least squares but not its zero set, so a
+    Why: divided by their tolerances, the rows' gradients span orders of magnitude (level
+    walk at its guess, inf-norms: the yaw moment's up to 1.3e6, the joint limits' 1.2e5,
+    the ZMP's and friction's 4.5e4, the contact rows' under 1e4, and the stage durations'
+    6e8 over their 1e-9 s tolerance: weights down to 0.087, 0.29, 0.47 and 0.004), and the
+    damping and the least-squares compromise of the stiff rows then hold the soft ones:
+    the feasibility phase of the level walk crept from 1.53 to 0.97 tolerances over 27
+    iterations at three contact heights, the step that fixes them damped away. Weights change the least squares but not its zero set, so a
     solve without a cost (whose end is a zero residual within tolerance) may weight its
     rows freely; the square root (half of full equilibration, in log scale) keeps the
     stiff rows heavier than the soft ones, which full equilibration above scale did not

@@ -98,7 +98,7 @@ class SolverSettings:
         constraint row of the least squares is weighted by min(1, sqrt(lm_row_scale /
         |dr_i/dx|_inf)), r_i the row's residual over its tolerance, from the variant's first
         Jacobian of the solve (gauss_newton.py `row_weights`): the yaw moment's rows, whose
-        gradients reach 1e9, no longer damp away the steps of the contact rows (1e3). The
+        gradients reach 1e6, no longer damp away the steps of the contact rows (1e3). The
         feasible set is the same; the convergence test and the multipliers' updates see the
         unweighted residuals. 1e4 (the default) took the feasibility phases of the three
         walks and the 12 sweep variants from 722 to 235 LM iterations in all; 0: off (every
