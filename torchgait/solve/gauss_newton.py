@@ -942,11 +942,13 @@ def row_weights(J: torch.Tensor, rho: float, n_cost: int, scale: float) -> torch
     6e8 over their 1e-9 s tolerance: weights down to 0.087, 0.29, 0.47 and 0.004), and the
     damping and the least-squares compromise of the stiff rows then hold the soft ones:
     the feasibility phase of the level walk crept from 1.53 to 0.97 tolerances over 27
-    iterations at three contact heights, the step that fixes them damped away. Weights change the least squares but not its zero set, so a
-    solve without a cost (whose end is a zero residual within tolerance) may weight its
-    rows freely; the square root (half of full equilibration, in log scale) keeps the
-    stiff rows heavier than the soft ones, which full equilibration above scale did not
-    (docs/benchmark_notes.md)."""
+    iterations at three contact heights, the step that fixes them damped away. Weights
+    change the least squares but not its zero set, so a solve without a cost (whose end
+    is a zero residual within tolerance) may weight its rows freely; the square root (half
+    of full equilibration, in log scale) keeps the stiff rows heavier than the soft ones,
+    which full equilibration above scale did not (docs/benchmark_notes.md). With the
+    plain step (lm_step "hinge", a clamped first Jacobian) an inequality row inactive
+    there has no derivative and keeps weight 1."""
     ij, v = J.indices(), J.values()
     rows = ij[0] >= n_cost
     norm = torch.zeros(J.shape[0] - n_cost, dtype=v.dtype, device=v.device).scatter_reduce_(
