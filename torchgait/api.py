@@ -569,7 +569,7 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
                    progress=_tagged(progress, "feasibility"))
         done.append(feas)
         x0 = feas.x
-    descent = settings.descent_cycles > 0 and _has_cost(P)
+    descent = settings.descent_cycles > 0 and P.has_cost()
     skipped = []
     if feas is not None and descent:
         # the descent phase lowers the cost from the feasible motions; the full phase is
@@ -599,10 +599,6 @@ def solve_phases(P: GaitProblem, x0: torch.Tensor, settings: SolverSettings, pro
                 _polish(P, res, settings, run, progress, only=late)
             _keep_feasible(P, res, feas)
     return res
-
-
-def _has_cost(P: GaitProblem) -> bool:
-    return any(w != 0 for w in P.settings.cost_weights.values())
 
 
 def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> torch.Tensor:

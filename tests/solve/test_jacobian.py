@@ -232,6 +232,22 @@ def test_a_jacobian_given_the_body_at_its_point_is_the_same_bit_for_bit():
             assert torch.equal(a.values(), b.values())
 
 
+def _lsq_at_a_random_point(seed: int):
+    """The one-step walk on two slopes near its guess, its LM least squares there, and
+    random multipliers: (P, x, lsq, r, lam, rho)."""
+    from torchgait.solve.gauss_newton import _LSQ
+    from torchgait.solve.penalty import SolverSettings
+
+    P = small_problem(load_skeleton(), slopes=(0.0, 0.2))
+    g = torch.Generator().manual_seed(seed)
+    x = initial_guess(P) + 0.01 * torch.randn(P.B, P.n_var, generator=g, dtype=torch.float64)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(P.B, dtype=torch.bool))
+    lam = torch.randn(r.shape, generator=g, dtype=torch.float64)
+    rho = torch.tensor([10.0, 3.0], dtype=torch.float64)
+    return P, x, lsq, r, lam, rho
+
+
 @pytest.mark.parametrize("clamp", [False, True])
 def test_the_jacobian_from_the_raw_rows_is_the_forward_mode_through_the_residual(clamp):
     """The LM forms the compressed Jacobian of F's raw rows (`_LSQ.raw_blocks`: the cost rows,
@@ -240,17 +256,10 @@ def test_the_jacobian_from_the_raw_rows_is_the_forward_mode_through_the_residual
     entries to the bit, as the forward mode through `residual_of` gives, for the unclamped
     and the clamped rows (multipliers that put some inequality rows on either side of their
     clamp), the dense `jacobian` and the sparse one alike."""
-    from torchgait.solve.gauss_newton import _LSQ
     from torchgait.solve.jacobian import compressed_jacobian
     from torchgait.solve.penalty import SolverSettings
 
-    P = small_problem(load_skeleton(), slopes=(0.0, 0.2))
-    g = torch.Generator().manual_seed(7)
-    x = initial_guess(P) + 0.01 * torch.randn(P.B, P.n_var, generator=g, dtype=torch.float64)
-    lsq = _LSQ(P, SolverSettings())
-    _, r, _ = lsq.merit.violation_at(x, torch.ones(P.B, dtype=torch.bool))
-    lam = torch.randn(r.shape, generator=g, dtype=torch.float64)
-    rho = torch.tensor([10.0, 3.0], dtype=torch.float64)
+    P, x, lsq, r, lam, rho = _lsq_at_a_random_point(7)
     F, Js = lsq.sparse_jacobian(P, x, lam, rho, clamp=clamp)
     n = x.shape[1]
     seeds = torch.zeros(lsq.n_colors, n, dtype=x.dtype)
@@ -277,17 +286,11 @@ def test_the_weighted_rows_jacobian_is_the_forward_mode_through_the_weighted_res
     without a cost), the sparse Jacobian is the forward mode through `residual_of(..., w=w)`
     and F is that residual, to the bit; and a Jacobian formed with weights 1 and weighted
     afterwards (`_weighted_rows`, the solver's first Jacobian of a variant) is the same."""
-    from torchgait.solve.gauss_newton import _LSQ, _weighted_rows, row_weights
+    from torchgait.solve.gauss_newton import _weighted_rows, row_weights
     from torchgait.solve.jacobian import compressed_jacobian
     from torchgait.solve.penalty import SolverSettings
 
-    P = small_problem(load_skeleton(), slopes=(0.0, 0.2))
-    g = torch.Generator().manual_seed(3)
-    x = initial_guess(P) + 0.01 * torch.randn(P.B, P.n_var, generator=g, dtype=torch.float64)
-    lsq = _LSQ(P, SolverSettings())
-    _, r, _ = lsq.merit.violation_at(x, torch.ones(P.B, dtype=torch.bool))
-    lam = torch.randn(r.shape, generator=g, dtype=torch.float64)
-    rho = torch.tensor([10.0, 3.0], dtype=torch.float64)
+    P, x, lsq, r, lam, rho = _lsq_at_a_random_point(3)
     F1, J1 = lsq.sparse_jacobian(P, x, lam, rho, clamp=clamp, w=torch.ones_like(r))
     nc = F1.shape[1] - r.shape[1]
     w = torch.stack([row_weights(J1[b], float(rho[b]), nc, 1e3) for b in range(P.B)])

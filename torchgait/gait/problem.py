@@ -590,6 +590,11 @@ class GaitProblem:
                            c(self.mu), c(self.d_min), c(self.y_max), self.settings,
                            lever=c(self.lever))
 
+    def has_cost(self) -> bool:
+        """Whether any cost term has a nonzero weight (a problem without one is a
+        feasibility problem: its solves end at their first iterate within tolerance)."""
+        return any(w != 0 for w in self.settings.cost_weights.values())
+
     def select(self, index) -> GaitProblem:
         """The sub-problem of variants `index` (list of ints)."""
         index = list(index)

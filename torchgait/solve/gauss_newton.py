@@ -1025,8 +1025,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     st = _State.start(viol, r0.shape[1], s)
     # the constraint rows' weights (s.lm_row_scale, `row_weights`) in a solve without a
     # cost: each variant's from its first Jacobian (W_set), then fixed for the solve
-    weighted = s.lm_row_scale > 0 and not any(
-        c != 0 for c in problem.settings.cost_weights.values())
+    weighted = s.lm_row_scale > 0 and not problem.has_cost()
     W = torch.ones_like(r0) if weighted else None
     W_set = torch.zeros(B, dtype=torch.bool, device=x0.device)
     vcur = viol.clone()     # (B,) worst violation / tolerance at each variant's iterate
@@ -1092,6 +1091,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             # stays, since damping_scale's means over its strided diagonals round as they do
             del normal
         evals[ii] += (~chord).long()
+        # (len(idx), R) their rows' weights, once the first Jacobians have set them
+        Wi = None if W is None else W[ii]
         f0 = (F * F).sum(-1)
         D = damping_scale(JtJ.diagonal(dim1=1, dim2=2), vcur[ii], s.lm_damping,
                           s.lm_damping_switch)
@@ -1119,7 +1120,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             if s.lm_geodesic > 0:
                 dx = _geodesic(lsq, sub, x[ii], dx, Fu, Js, always, JtJ, m[:, None] * D,
                                lam_eff()[ii], st.rho[ii], todo, s.lm_geodesic, evals, ii,
-                               w=None if W is None else W[ii])
+                               w=Wi)
             # trust region in the (lever-scaled) variables: at most max_step per entry
             big = dx.abs().max(-1, keepdim=True).values
             dx = dx * (s.max_step / big.clamp(min=s.max_step))
@@ -1138,12 +1139,12 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                     # as `residual` clamps them (an unclamped row times 0 or 1)
                     Fut, rt, body_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii],
                                                 clamp=not active_set,
-                                                w=None if W is None else W[ii])
+                                                w=Wi)
                     Fut = Fut.to(LINEAR_ALGEBRA_DTYPE)
                     Ft = Fut * (always | (Fut > 0)) if active_set else Fut
                 else:
                     Ft, rt, body_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii],
-                                               w=None if W is None else W[ii])
+                                               w=Wi)
                     Ft = Ft.to(LINEAR_ALGEBRA_DTYPE)
             evals[ii] += todo.long()
             ft = (Ft * Ft).sum(-1)
