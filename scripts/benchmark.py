@@ -144,13 +144,16 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
-def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1,
-                    descent_target=None, lm_factor=None, lm_row_scale=None):
+# the solver settings that scripts/benchmark.py's flags can set (--descent-target, ...)
+SOLVER_FLAGS = ("descent_target", "lm_factor", "lm_row_scale")
+
+
+def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1, solver=None):
     """One batched solve from the initial guess, or along chains where the variants' configs
     set solver.continuation (torchgait.api.solve_chains); returns a dict of its measurements.
     workers > 1: the batch on that many CPU processes (torchgait.api.solve_in_processes;
-    the wall time includes starting them). descent_target: solver.descent_target, lm_factor:
-    solver.lm_factor, lm_row_scale: solver.lm_row_scale (None: the config's)."""
+    the wall time includes starting them). solver: {setting: value} of SOLVER_FLAGS that
+    replace the config's (a value None leaves the config's)."""
     from torchgait.api import (
         build_problem,
         continuation_chains,
@@ -165,12 +168,7 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1,
     s = solver_settings(variants[0].config)
     s = replace(s, max_evals=min(s.max_evals, max_evals) if max_evals else s.max_evals,
                 max_iter=min(s.max_iter, max_iter) if max_iter else s.max_iter)
-    if descent_target is not None:
-        s = replace(s, descent_target=descent_target)
-    if lm_factor is not None:
-        s = replace(s, lm_factor=lm_factor)
-    if lm_row_scale is not None:
-        s = replace(s, lm_row_scale=lm_row_scale)
+    s = replace(s, **{k: v for k, v in (solver or {}).items() if v is not None})
     axis = variants[0].config.solver.continuation
     started = None
     if axis is not None and len(variants) > 1:
@@ -201,8 +199,7 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1,
                 variants=[v.name for v in variants],
                 peak_mib=mem.peak_mib, workers=workers if len(variants) > 1 else 1,
                 settings=dict(inner=s.inner, max_evals=s.max_evals, max_iter=s.max_iter,
-                              descent_target=s.descent_target, lm_factor=s.lm_factor,
-                              lm_row_scale=s.lm_row_scale),
+                              **{k: getattr(s, k) for k in SOLVER_FLAGS}),
                 **({} if started is None else dict(continuation=axis, started_from=started)))
 
 
@@ -357,7 +354,9 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
             f"`{info['lm_factor']}`." if info.get("lm_factor") else "")
          + (f" torchgait weighted the constraint rows of its solves without a cost with "
             f"solver.lm_row_scale = {info['lm_row_scale']:g}."
-            if info.get("lm_row_scale") is not None else ""), "",
+            if info.get("lm_row_scale") else "")
+         + (" torchgait's constraint rows were not weighted (solver.lm_row_scale = 0)."
+            if info.get("lm_row_scale") == 0 else ""), "",
          "## torchgait, batched", "",
          "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
          "evaluations (median / max) | worst viol. (median / max) | conv. | cost | peak MiB "
@@ -592,6 +591,7 @@ def main(argv=None) -> int:
         raw.write_text(json.dumps(dict(complete=False, rows=rows, peers=peers), indent=2,
                                   default=str) + "\n")
 
+    flags = {k: getattr(args, k) for k in SOLVER_FLAGS}
     cases = [(p, B) for p in args.problems for B in ([1] if p == "level" else args.batches)]
     # one untimed solve first: imports, lazily built tables and allocator warm-up
     torchgait_solve(variants(*cases[0]), _DTYPES[args.dtype[0]], device, 1, 1)
@@ -605,8 +605,7 @@ def main(argv=None) -> int:
             n_rep = args.repeats_large if B >= args.large_batch else args.repeats
             for k in range(n_rep):
                 runs.append(torchgait_solve(vs, _DTYPES[dn], device, args.max_evals, args.max_iter,
-                                            args.workers, args.descent_target,
-                                            args.lm_factor, args.lm_row_scale))
+                                            args.workers, flags))
                 r = runs[-1]
                 print(f"torchgait {problem} {dn} B={B:3d} repeat {k}: {r['wall_s']:7.1f} s "
                       f"({r['per_gait_s']:6.2f} s/gait), converged {r['converged']}/{B}, "
@@ -657,8 +656,7 @@ def main(argv=None) -> int:
                        f"kinematic_phase={base.solver.kinematic_phase}",
                 peer_variants=len(pvs), peer_B=peer_B, peer_max_iter=args.peer_max_iter,
                 peer_max_time=args.peer_max_time, total_s=time.perf_counter() - t_all,
-                continuation=args.continuation or None, descent_target=args.descent_target,
-                lm_factor=args.lm_factor, lm_row_scale=args.lm_row_scale,
+                continuation=args.continuation or None, **flags,
                 peer_cold_share=None if chains is None else len(chains) / peer_B,
                 defaults=dict(vars(SolverSettings())), pattern_cache=pattern_cache,
                 **_versions(),
