@@ -769,6 +769,37 @@ def test_normal_equations_laid_out_by_the_patterns_order_are_the_same_bits(skel)
     assert int(a[0].count_nonzero()) == 0
 
 
+def test_normal_matrix_by_the_sparse_blas_is_torchs_product_bit_for_bit(skel, monkeypatch):
+    """J^T W J by MKL's sparse product (solve/sparse_blas.py) equals torch.sparse.mm's, bit
+    for bit, for masks, the +1 / -1 weights of the active-set refresh and no rows at all,
+    and is symmetric to the bit; without the routines (or in float32) weighted_normal forms
+    it with torch, as before."""
+    from torchgait.solve import gauss_newton as gn
+    from torchgait.solve import sparse_blas
+
+    lsq, J, F = _lm_rows(skel)
+    J, F = gn._wide(J), F.to(torch.float64)
+    if sparse_blas._routines() is None:
+        pytest.skip("this torch's CPU library does not export MKL's sparse routines")
+    g = torch.Generator().manual_seed(6)
+    weights = []
+    for share in (1.0, 0.5, 0.05, 0.0):
+        w = (torch.rand(F.shape, generator=g) < share).to(F.dtype)
+        w[torch.rand(F.shape, generator=g) < 0.3 * share] = -1.0
+        weights.append(w)
+    got = [sparse_blas.normal_matrix(J, w) for w in weights]
+    with_mkl = [_LSQ.weighted_normal(J, w, F, lsq.t_order) for w in weights]
+    monkeypatch.setattr(gn, "normal_matrix", lambda J, w: None)
+    with_torch = [_LSQ.weighted_normal(J, w, F, lsq.t_order) for w in weights]
+    for a, b, c in zip(got, with_mkl, with_torch, strict=True):
+        assert torch.equal(a, c[0]) and torch.equal(b[0], c[0]) and torch.equal(b[1], c[1])
+        assert torch.equal(a, a.mT)
+    assert int(got[-1].count_nonzero()) == 0
+    assert float(got[0].abs().max()) > 0
+    # float32 is torch's, not MKL's
+    assert sparse_blas.normal_matrix(J.float(), weights[0].float()) is None
+
+
 def test_damped_cholesky_is_torchs_factor_bit_for_bit(skel, monkeypatch):
     """`damped_cholesky` (torch's own LAPACK dpotrf in place on one copy of the matrix):
     the normal equations the solver forms are symmetric to the bit, and their damped factor

@@ -45,6 +45,7 @@ from .coloring import greedy_coloring
 from .envelope import EnvelopePlan, envelope_cholesky, envelope_order, torch_cpu_routines
 from .jacobian import compressed_jacobian
 from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
+from .sparse_blas import normal_matrix
 
 # structure key -> (pattern of every cost term and constraint row, cost rows per term, n cost
 # rows); (structure key, active cost terms) -> (pattern, column colours)
@@ -639,13 +640,19 @@ class _LSQ:
         order: (nnz,) long, the permutation that puts Js's entries in column-major order
         (`_LSQ.t_order`, for a Js laid out as the solver's pattern), or None: J^T is then
         laid out by it instead of by a sort of its entries (coalesce), the same tensor
-        (level walk: 3 ms of a call's 20)."""
+        (level walk: 3 ms of a call's 20).
+
+        J^T W J comes from MKL's sparse product where torch's CPU library exports it
+        (`sparse_blas.normal_matrix`, float64 on the CPU: the same bits as torch.sparse.mm,
+        10 against 27 ms a call on the level walk's J on one thread), else from
+        torch.sparse.mm; J^T W F from torch.sparse.mm either way."""
         ij, v = Js.indices(), Js.values()
         keep = w[ij[0]] != 0
         idx = ij[:, keep]
         vals = v[keep]
-        Jw = torch.sparse_coo_tensor(idx, vals * w[idx[0]], Js.shape, check_invariants=False,
-                                     is_coalesced=True)
+        # J^T W J by MKL's sparse product where torch's library has it (the same bits in
+        # 0.4 of the time, solve/sparse_blas.py); J^T W F by torch either way
+        JtJ = normal_matrix(Js, w)
         if order is None:
             Jt = torch.sparse_coo_tensor(idx, vals, Js.shape, check_invariants=False,
                                          is_coalesced=True).t().coalesce()
@@ -659,7 +666,11 @@ class _LSQ:
         with warnings.catch_warnings():
             # sparse.mm goes through CSR internally, which announces itself as beta
             warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-            return torch.sparse.mm(Jt, Jw).to_dense(), torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
+            if JtJ is None:
+                Jw = torch.sparse_coo_tensor(idx, vals * w[idx[0]], Js.shape,
+                                             check_invariants=False, is_coalesced=True)
+                JtJ = torch.sparse.mm(Jt, Jw).to_dense()
+            return JtJ, torch.sparse.mm(Jt, (F * w)[:, None])[:, 0]
 
     @staticmethod
     def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256,
