@@ -286,21 +286,22 @@ def test_row_weights_leave_solves_with_a_cost_alone(skel):
     assert not torch.equal(a.x, b.x)
 
 
-def test_row_weights_halve_the_level_walks_feasibility_phase():
-    """The paper's level walk (configs/level.yaml), its feasibility phase from the guess:
-    with the rows weighted (lm_row_scale 1e4, the default) it converges in under half the
-    LM iterations it takes with the rows as their tolerances scale them (lm_row_scale 0):
-    14 against 46 at the commit that brought the weights, where the unweighted path sits
-    25 iterations at three contact heights of 1.5 tolerances. Over the three walks and the
-    12 sweep variants, 235 against 722 iterations in all (docs/benchmark_notes.md).
-    On small problems without that stall the weights do not pay: the one-step walk on
-    three slopes, 2 or 4 segments per stage, took 103 against 76 and 65 against 29
-    iterations. A path's length follows its rounding; if this trips after a change of
-    rounding, re-measure the walks and the sweep."""
+def test_row_weights_halve_the_030_inclines_feasibility_phase():
+    """The paper's 0.30 incline (configs/slope_030.yaml), its feasibility phase from the
+    guess: with the rows weighted (lm_row_scale 1e4, the default) it converges in under half
+    the LM iterations it takes with the rows as their tolerances scale them (lm_row_scale
+    0), and in at most 30. Measured under five roundings of the same code (two machines,
+    MKL_CBWR=COMPATIBLE, ATEN_CPU_CAPABILITY=default, one thread): 19 / 47, 18 / 73, 21 / 74,
+    18 / 184, 13 / 32. Over the three walks and the 12 sweep variants, 235 against 722
+    iterations in all on one machine and 298 against 801 on the other
+    (docs/benchmark_notes.md). The level walk is not the test: its unweighted path took 46
+    iterations on the first machine and 16 on the second (14 weighted on both). On small
+    problems without that stall the weights do not pay: the one-step walk on three slopes,
+    2 or 4 segments per stage, took 103 against 76 and 65 against 29 iterations."""
     from torchgait.api import _phase_problem, build_problem, solver_settings
     from torchgait.config import expand_variants, load_config
 
-    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "level.yaml")
+    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "slope_030.yaml")
     P = build_problem(expand_variants(cfg))
     x0 = initial_guess(P)
     Pf = _phase_problem(P, cost_weights={})
@@ -310,7 +311,7 @@ def test_row_weights_halve_the_level_walks_feasibility_phase():
         res = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=scale))
         assert res.status == ["converged"], scale
         its[scale] = int(res.iterations[0])
-    assert its[1e4] <= 0.5 * its[0.0], its
+    assert its[1e4] <= 0.5 * its[0.0] and its[1e4] <= 30, its
 
 
 def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
