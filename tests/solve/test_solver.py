@@ -306,12 +306,15 @@ def test_row_weights_halve_the_030_inclines_feasibility_phase():
     x0 = initial_guess(P)
     Pf = _phase_problem(P, cost_weights={})
     s = solver_settings(cfg)
-    its = {}
-    for scale in (0.0, 1e4):
-        res = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=scale))
-        assert res.status == ["converged"], scale
-        its[scale] = int(res.iterations[0])
-    assert its[1e4] <= 0.5 * its[0.0] and its[1e4] <= 30, its
+    res = solve_batch_lm(Pf, x0, s)
+    assert s.lm_row_scale == 1e4 and res.status == ["converged"]
+    its = int(res.iterations[0])
+    assert its <= 30, its
+    # unweighted, the phase has not converged in twice as many (its budget, to keep the
+    # test short)
+    res0 = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=0.0, max_iter=2 * its - 1))
+    assert res0.status == ["max_iter"] and int(res0.iterations[0]) == 2 * its - 1, \
+        (its, res0.status, res0.iterations)
 
 
 def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
