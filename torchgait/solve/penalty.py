@@ -101,7 +101,8 @@ class SolverSettings:
         gradients reach 1e6, no longer damp away the steps of the contact rows (1e3). The
         feasible set is the same; the convergence test and the multipliers' updates see the
         unweighted residuals. 1e4 (the default) took the feasibility phases of the three
-        walks and the 12 sweep variants from 722 to 235 LM iterations in all; 0: off (every
+        walks and the 12 sweep variants from 722 to 235 LM iterations in all (from 801 to
+        298 on a machine whose rounding drew other paths); 0: off (every
         row as its tolerance scales it). The solves with a cost (full phase, descent)
         are not weighted.
     lm_geodesic: > 0 adds the geodesic acceleration to each LM trial step where its size
