@@ -4,11 +4,11 @@
 the sparse product and then the caller makes it dense: on the level walk's Jacobian (6544
 rows, 1282 columns, 110k entries) 27 ms a call on one thread, 13 % of an LM iteration.
 MKL's `mkl_sparse_d_spmmd` (the product of two CSR matrices into a dense array) forms the
-same matrix from the same entries in 10 ms, the same bits (it sums each entry's products in
-the same order of the rows). torch links MKL statically and exports its sparse routines;
-they are reached here through ctypes, as `envelope.torch_cpu_routines` reaches its BLAS and
-LAPACK, by their 32-bit-index names (`*_i4`: the CSR arrays are int32 whatever interface
-the library was built with). Where they are missing (another BLAS, CUDA, float32) or do
+same matrix from the same entries in 10 ms, and to the same bits on the solver's Jacobians
+(a test checks it, and the B = 64 sweep's 3547 iterations came out the same). torch links
+MKL statically and exports its sparse routines; they are reached here through ctypes, as
+`envelope.torch_cpu_routines` reaches its BLAS and LAPACK, by their 32-bit-index names
+(`*_i4`: the CSR arrays are int32 whatever interface the library was built with). Where they are missing (another BLAS, CUDA, float32) or do
 not give the product of a test matrix exactly, `normal_matrix` returns None and the caller
 forms the product with torch, as before.
 """
