@@ -791,9 +791,13 @@ def test_normal_matrix_by_the_sparse_blas_is_torchs_product_bit_for_bit(skel, mo
         w = (torch.rand(F.shape, generator=g) < share).to(F.dtype)
         w[torch.rand(F.shape, generator=g) < 0.3 * share] = -1.0
         weights.append(w)
-    got = [sparse_blas.normal_matrix(J, w) for w in weights]
+    def kept(J, w):
+        keep = w[J.indices()[0]] != 0
+        return J.indices()[:, keep], J.values()[keep]
+
+    got = [sparse_blas.normal_matrix(*kept(J, w), w, J.shape) for w in weights]
     with_mkl = [_LSQ.weighted_normal(J, w, F, lsq.t_order) for w in weights]
-    monkeypatch.setattr(gn, "normal_matrix", lambda J, w: None)
+    monkeypatch.setattr(gn, "normal_matrix", lambda *a: None)
     with_torch = [_LSQ.weighted_normal(J, w, F, lsq.t_order) for w in weights]
     for a, b, c in zip(got, with_mkl, with_torch, strict=True):
         assert torch.equal(a, c[0]) and torch.equal(b[0], c[0]) and torch.equal(b[1], c[1])
@@ -801,7 +805,8 @@ def test_normal_matrix_by_the_sparse_blas_is_torchs_product_bit_for_bit(skel, mo
     assert int(got[-1].count_nonzero()) == 0
     assert float(got[0].abs().max()) > 0
     # float32 is torch's, not MKL's
-    assert sparse_blas.normal_matrix(J.float(), weights[0].float()) is None
+    Jf, wf = J.float(), weights[0].float()
+    assert sparse_blas.normal_matrix(*kept(Jf, wf), wf, J.shape) is None
 
 
 def test_damped_cholesky_is_torchs_factor_bit_for_bit(skel, monkeypatch):

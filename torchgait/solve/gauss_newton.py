@@ -652,7 +652,7 @@ class _LSQ:
         vals = v[keep]
         # J^T W J by MKL's sparse product where torch's library has it (the same bits in
         # 0.4 of the time, solve/sparse_blas.py); J^T W F by torch either way
-        JtJ = normal_matrix(Js, w)
+        JtJ = normal_matrix(idx, vals, w, Js.shape)
         if order is None:
             Jt = torch.sparse_coo_tensor(idx, vals, Js.shape, check_invariants=False,
                                          is_coalesced=True).t().coalesce()

@@ -43,7 +43,7 @@ def _routines():
     J[torch.rand(9, 5, generator=g) < 0.5] = 0.0
     J[3] = 0.0                            # an empty row
     w = torch.tensor([1.0, 0.0, -1.0, 1.0, 2.0, 1.0, 0.0, 1.0, 1.0], dtype=torch.float64)
-    S = J.to_sparse_coo().coalesce()
+    S = (J * (w != 0)[:, None]).to_sparse_coo().coalesce()
     got = _product(fs, S.indices(), S.values(), w, J.shape)
     want = (J * w[:, None]).T @ J
     if got is None or not torch.allclose(got, want, rtol=1e-14, atol=1e-14):
@@ -51,20 +51,20 @@ def _routines():
     return fs
 
 
-def _product(fs, idx: torch.Tensor, vals: torch.Tensor, w: torch.Tensor, shape) -> torch.Tensor | None:
-    """(diag(w) J)^T J, dense (n, n), of J (M, n) given by its entries idx (2, nnz) (row-major,
-    as a coalesced COO tensor holds them) and vals (nnz,) float64; None on an MKL error."""
+def _product(fs, idx: torch.Tensor, vals: torch.Tensor, w: torch.Tensor, shape
+             ) -> torch.Tensor | None:
+    """sum_m w_m J_m^T J_m, dense (n, n), of J (M, n) given by its entries idx (2, nnz) long
+    (row-major, as a coalesced COO tensor holds them) and vals (nnz,) float64 in the rows to
+    be summed, and the rows' weights w (M,); None on an MKL error."""
     create, spmmd, destroy = fs
     M, n = (int(s) for s in shape)
-    keep = w[idx[0]] != 0
-    rows, cols = idx[0][keep], idx[1][keep]
-    v = vals[keep].contiguous()
-    if v.numel() == 0:                    # MKL refuses a matrix without entries
+    if vals.numel() == 0:                 # MKL refuses a matrix without entries
         return torch.zeros(n, n, dtype=torch.float64)
-    vw = (v * w[rows]).contiguous()
+    v = vals.contiguous()
+    vw = (v * w[idx[0]]).contiguous()
     crow = torch.zeros(M + 1, dtype=torch.int32)
-    crow[1:] = torch.bincount(rows, minlength=M).cumsum(0)
-    col = cols.to(torch.int32).contiguous()
+    crow[1:] = torch.bincount(idx[0], minlength=M).cumsum(0)
+    col = idx[1].to(torch.int32).contiguous()
     C = torch.empty(n, n, dtype=torch.float64)
     handles = []
     try:
@@ -84,14 +84,17 @@ def _product(fs, idx: torch.Tensor, vals: torch.Tensor, w: torch.Tensor, shape) 
     return C if st == 0 else None
 
 
-def normal_matrix(J: torch.Tensor, w: torch.Tensor) -> torch.Tensor | None:
-    """sum_m w_m J_m^T J_m (n, n) dense, of a coalesced sparse COO J (M, n) and row weights
-    w (M,), over the rows with w_m != 0, by MKL's sparse product on the CPU in float64; None
-    where that is not at hand (the caller then forms it with torch.sparse.mm)."""
-    if J.device.type != "cpu" or J.dtype != torch.float64 or w.dtype != torch.float64 \
-            or J.shape[0] >= 2 ** 31 or J._nnz() >= 2 ** 31:
+def normal_matrix(idx: torch.Tensor, vals: torch.Tensor, w: torch.Tensor, shape
+                  ) -> torch.Tensor | None:
+    """sum_m w_m J_m^T J_m (n, n) dense, of a sparse J (M, n) = shape given by its entries in
+    the rows m with w_m != 0: idx (2, nnz) long, row-major (a coalesced COO tensor's
+    order), vals (nnz,), with the rows' weights w (M,); by MKL's sparse product on the CPU
+    in float64, or None where that is not at hand (the caller then forms it with
+    torch.sparse.mm)."""
+    if vals.device.type != "cpu" or vals.dtype != torch.float64 \
+            or w.dtype != torch.float64 or max(int(shape[0]), vals.numel()) >= 2 ** 31:
         return None
     fs = _routines()
     if fs is None:
         return None
-    return _product(fs, J.indices(), J.values(), w, J.shape)
+    return _product(fs, idx, vals, w, shape)
