@@ -8,9 +8,10 @@ same matrix from the same entries in 10 ms, and to the same bits on the solver's
 (a test checks it, and the B = 64 sweep's 3547 iterations came out the same). torch links
 MKL statically and exports its sparse routines; they are reached here through ctypes, as
 `envelope.torch_cpu_routines` reaches its BLAS and LAPACK, by their 32-bit-index names
-(`*_i4`: the CSR arrays are int32 whatever interface the library was built with). Where they are missing (another BLAS, CUDA, float32) or do
-not give the product of a test matrix exactly, `normal_matrix` returns None and the caller
-forms the product with torch, as before.
+(`*_i4`: the CSR arrays are int32 whatever interface the library was built with). Where
+they are missing (another BLAS, CUDA, float32) or do not give the product of a test
+matrix to rounding, `normal_matrix` returns None and the caller forms the product with
+torch, as before.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ _LAYOUT_ROW_MAJOR = 101
 @functools.cache
 def _routines():
     """(create_csr, spmmd, destroy) from torch's CPU library, or None where they are not
-    exported or do not give the product of a test matrix to the bit."""
+    exported or do not give the product of a test matrix to rounding (1e-14)."""
     fs = torch_cpu_routines("mkl_sparse_d_create_csr_i4", "mkl_sparse_d_spmmd_i4",
                             "mkl_sparse_destroy_i4")
     if fs is None:
