@@ -791,6 +791,7 @@ def test_normal_matrix_by_the_sparse_blas_is_torchs_product_bit_for_bit(skel, mo
         w = (torch.rand(F.shape, generator=g) < share).to(F.dtype)
         w[torch.rand(F.shape, generator=g) < 0.3 * share] = -1.0
         weights.append(w)
+
     def kept(J, w):
         keep = w[J.indices()[0]] != 0
         return J.indices()[:, keep], J.values()[keep]

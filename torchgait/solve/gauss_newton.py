@@ -650,9 +650,7 @@ class _LSQ:
         keep = w[ij[0]] != 0
         idx = ij[:, keep]
         vals = v[keep]
-        # J^T W J by MKL's sparse product where torch's library has it (the same bits in
-        # 0.4 of the time, solve/sparse_blas.py); J^T W F by torch either way
-        JtJ = normal_matrix(idx, vals, w, Js.shape)
+        JtJ = normal_matrix(idx, vals, w, Js.shape)       # None: torch's product below
         if order is None:
             Jt = torch.sparse_coo_tensor(idx, vals, Js.shape, check_invariants=False,
                                          is_coalesced=True).t().coalesce()
