@@ -145,7 +145,7 @@ def _sync(device):
 
 
 # the solver settings that scripts/benchmark.py's flags can set (--descent-target, ...)
-SOLVER_FLAGS = ("descent_target", "lm_factor", "lm_row_scale")
+SOLVER_FLAGS = ("descent_target", "lm_factor", "lm_row_scale", "lm_damping_run")
 
 
 def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1, solver=None):
@@ -356,7 +356,11 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
             f"solver.lm_row_scale = {info['lm_row_scale']:g}."
             if info.get("lm_row_scale") else "")
          + (" torchgait's constraint rows were not weighted (solver.lm_row_scale = 0)."
-            if info.get("lm_row_scale") == 0 else ""), "",
+            if info.get("lm_row_scale") == 0 else "")
+         + (f" torchgait's LM damping came down over good steps in a row with "
+            f"solver.lm_damping_run = {info['lm_damping_run']:g}"
+            + (" (Nielsen's update)" if info["lm_damping_run"] == 1 else "") + "."
+            if info.get("lm_damping_run") is not None else ""), "",
          "## torchgait, batched", "",
          "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
          "evaluations (median / max) | worst viol. (median / max) | conv. | cost | peak MiB "
@@ -537,6 +541,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lm-row-scale", type=float, default=None,
                     help="torchgait's solver.lm_row_scale: the weights of the constraint rows "
                          "in the LM's solves without a cost (0: off; default: the config's)")
+    ap.add_argument("--lm-damping-run", type=float, default=None,
+                    help="torchgait's solver.lm_damping_run: how far good LM steps in a row "
+                         "take the damping down (1: Nielsen's update; default: the config's)")
     ap.add_argument("--tiny", action="store_true", help="a one-step problem (smoke test)")
     ap.add_argument("--config", default=str(ROOT / "configs" / "level.yaml"))
     ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
@@ -563,6 +570,10 @@ def main(argv=None) -> int:
     if args.lm_row_scale is not None and not (math.isfinite(args.lm_row_scale)
                                               and args.lm_row_scale >= 0):
         ap.error(f"--lm-row-scale {args.lm_row_scale!r}: allowed a finite number >= 0 (0: off)")
+    if args.lm_damping_run is not None and not (math.isfinite(args.lm_damping_run)
+                                                and args.lm_damping_run >= 1):
+        ap.error(f"--lm-damping-run {args.lm_damping_run!r}: allowed a finite number >= 1 "
+                 "(1: Nielsen's update)")
     if args.peers == ["none"]:
         args.peers = []
     for d in args.dtype:

@@ -22,7 +22,7 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
                        "--peers", "slsqp,nosuchpeer", "--peer-variants", "1",
                        "--peer-max-iter", "2", "--peer-max-time", "20", "--threads", "1",
                        "--descent-target", "1e-3", "--lm-factor", "dense",
-                       "--lm-row-scale", "100",
+                       "--lm-row-scale", "100", "--lm-damping-run", "2",
                        "--out", str(out)]) == 0
     data = json.loads(out.with_suffix(".json").read_text())
     assert data["complete"] is True
@@ -30,6 +30,7 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     assert all(r["settings"]["descent_target"] == 1e-3 for r in data["rows"])
     assert all(r["settings"]["lm_factor"] == "dense" for r in data["rows"])
     assert all(r["settings"]["lm_row_scale"] == 100.0 for r in data["rows"])
+    assert all(r["settings"]["lm_damping_run"] == 2.0 for r in data["rows"])
     assert [(r["problem"], r["B"]) for r in data["rows"]] == [("sweep", 1), ("sweep", 2)]
     assert all(r["wall_s"] > 0 and 0 <= r["converged"] <= r["B"] for r in data["rows"])
     # each row names its variants and their costs (the peers' rows carry theirs)
@@ -44,6 +45,7 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     assert "at or below 0.001 (solver.descent_target" in text
     assert "solver.lm_factor = `dense`" in text
     assert "solver.lm_row_scale = 100." in text
+    assert "solver.lm_damping_run = 2." in text
     assert "| conv. | cost | peak MiB |" in text and "| cost (median) |" in text
     assert data["info"]["threads"] == 1
     # the tests' own pattern cache (tests/conftest.py), named in the report
@@ -81,6 +83,10 @@ def test_benchmark_refuses_a_negative_descent_target(bench, capsys):
         bench.main(["--tiny", "--batches", "1", "--peers", "none", "--lm-row-scale", "-1"])
     assert e.value.code == 2
     assert "--lm-row-scale -1.0: allowed a finite number >= 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        bench.main(["--tiny", "--batches", "1", "--peers", "none", "--lm-damping-run", "0.5"])
+    assert e.value.code == 2
+    assert "--lm-damping-run 0.5: allowed a finite number >= 1" in capsys.readouterr().err
 
 
 def test_an_interrupted_benchmark_keeps_the_cases_it_finished(bench, tmp_path, monkeypatch):

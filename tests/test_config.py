@@ -193,6 +193,8 @@ BAD = {
                                ["solver.lm_damping_update = 'nielsen'", "gain", "fixed"]),
     "zero damping switch": ({"solver": {"lm_damping_switch": 0}},
                             ["solver.lm_damping_switch = 0", "> 0"]),
+    "damping run below 1": ({"solver": {"lm_damping_run": 0.5}},
+                            ["solver.lm_damping_run = 0.5", ">= 1"]),
     "unknown lm factor": ({"solver": {"lm_factor": "sparse"}},
                           ["solver.lm_factor = 'sparse'", "'envelope', 'dense'"]),
     "unknown lm step": ({"solver": {"lm_step": "dogleg"}},

@@ -18,7 +18,7 @@ dataclass field below. Sections and what they hold:
                     hinge), lm_jacobian (pointwise | colours | direct), lm_factor
                     (envelope | dense), lm_damping
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
-                    lm_damping_update (gain | fixed),
+                    lm_damping_update (gain | fixed), lm_damping_run (>= 1),
                     lm_row_scale (>= 0, 0 off), lm_geodesic (>= 0, 0 off),
                     lm_reuse (0 <= . < 1, 0 off), phases,
                     descent_* (the descent phase; descent_cycles 0 turns it off;
@@ -239,6 +239,7 @@ class SolverSection:
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
     lm_damping_update: str = "gain"
+    lm_damping_run: float = 64.0
     lm_row_scale: float = 1e4
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
@@ -596,6 +597,7 @@ _SCHEMA: dict[str, Any] = {
         "lm_damping": _choice("adaptive", "marquardt", "geometric"),
         "lm_damping_switch": _POSITIVE,
         "lm_damping_update": _choice("gain", "fixed"),
+        "lm_damping_run": _num(ge=1),
         "lm_row_scale": _num(ge=0),
         "lm_geodesic": _num(ge=0),
         "lm_reuse": _num(ge=0, lt=1),

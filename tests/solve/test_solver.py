@@ -223,6 +223,8 @@ def test_settings_are_validated():
         SolverSettings(lm_damping_update="nielsen")
     with pytest.raises(ValueError, match="lm_damping_switch = 0.0: must be > 0"):
         SolverSettings(lm_damping_switch=0.0)
+    with pytest.raises(ValueError, match="lm_damping_run = 0.5: must be >= 1"):
+        SolverSettings(lm_damping_run=0.5)
     with pytest.raises(ValueError, match=r"lm_reuse = 1.0: must be in \[0, 1\)"):
         SolverSettings(lm_reuse=1.0)
 
@@ -548,26 +550,54 @@ def _random_lsq(seed, n_always, damping):
 def test_gain_damping_update_follows_the_gain_ratio():
     mu = torch.full((6,), 1e-2, dtype=torch.float64)
     nu = torch.tensor([2.0, 2.0, 8.0, 2.0, 4.0, 2.0], dtype=torch.float64)
+    one = torch.ones(6, dtype=torch.float64)
     acc = torch.tensor([True, True, True, False, False, True])
     rej = torch.tensor([False, False, False, True, False, False])
     # gain ratios 1, 1/2, 0, -3, 0.7 and a prediction of 0 (counts as 1)
     actual = torch.tensor([2.0, 1.0, 0.0, -6.0, 1.4, 1e-20], dtype=torch.float64)
     pred = torch.tensor([2.0, 2.0, 2.0, 2.0, 2.0, 0.0], dtype=torch.float64)
-    m, v = gain_damping_update(mu, nu, acc, rej, actual, pred)
+    m, v, u = gain_damping_update(mu, nu, one, acc, rej, actual, pred)
     torch.testing.assert_close(m, torch.tensor([1e-2 / 3, 1e-2, 2e-2, 2e-2, 1e-2, 1e-2 / 3],
                                                dtype=torch.float64))
     torch.testing.assert_close(v, torch.tensor([2.0, 2.0, 2.0, 4.0, 4.0, 2.0],
                                                dtype=torch.float64))
+    assert torch.equal(u, one)      # run_max 1: Nielsen's update, no runs
     # rejections in a row: x2, x4, x8
     m, v = mu[:1], nu[:1]
     for _ in range(3):
-        m, v = gain_damping_update(m, v, torch.tensor([False]), torch.tensor([True]),
-                                   actual[:1], pred[:1])
+        m, v, _ = gain_damping_update(m, v, one[:1], torch.tensor([False]),
+                                      torch.tensor([True]), actual[:1], pred[:1])
     torch.testing.assert_close(m, torch.tensor([1e-2 * 64], dtype=torch.float64))
     # the floor
-    m, _ = gain_damping_update(torch.tensor([1e-9], dtype=torch.float64), nu[:1],
-                               torch.tensor([True]), torch.tensor([False]), actual[:1], pred[:1])
+    m, _, _ = gain_damping_update(torch.tensor([1e-9], dtype=torch.float64), nu[:1], one[:1],
+                                  torch.tensor([True]), torch.tensor([False]), actual[:1],
+                                  pred[:1])
     assert float(m) == 1e-9
+
+
+def test_good_steps_in_a_row_take_the_damping_down_faster_up_to_run_max():
+    """lm_damping_run: good steps in a row divide by 3, 6, 12, then 3 run_max; a mediocre
+    step (gain ratio < 3/4) or a rejection starts the run again at 3."""
+    f64 = dict(dtype=torch.float64)
+    yes, no = torch.tensor([True]), torch.tensor([False])
+    good = (torch.tensor([2.0], **f64), torch.tensor([2.0], **f64))        # gain ratio 1
+    fair = (torch.tensor([1.2], **f64), torch.tensor([2.0], **f64))        # 0.6
+    m, v, u = torch.tensor([1.0], **f64), torch.tensor([2.0], **f64), torch.ones(1, **f64)
+    divisors = []
+    for kind in ["good"] * 5 + ["fair", "good", "rejected", "good", "good"]:
+        m0 = float(m)
+        if kind == "rejected":
+            m, v, u = gain_damping_update(m, v, u, no, yes, *good, run_max=8.0)
+            continue
+        m, v, u = gain_damping_update(m, v, u, yes, no, *(good if kind == "good" else fair),
+                                      run_max=8.0)
+        divisors.append(round(m0 / float(m), 6))
+    fair_div = round(1 / (1 - (2 * 0.6 - 1) ** 3), 6)
+    assert divisors == [3, 6, 12, 24, 24, fair_div, 3, 3, 6]
+    # a variant that neither accepted nor rejected keeps its run
+    _, _, u2 = gain_damping_update(m, v, torch.tensor([4.0], **f64), no, no, *good,
+                                   run_max=8.0)
+    assert float(u2) == 4.0
 
 
 def test_active_set_sweeps_descend_the_model_monotonically():

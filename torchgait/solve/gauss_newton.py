@@ -869,29 +869,42 @@ def damping_scale(diag: torch.Tensor, viol: torch.Tensor, mode: str = "adaptive"
     return torch.where((viol <= switch)[:, None], geo, D)
 
 
-def gain_damping_update(mu: torch.Tensor, nu: torch.Tensor, accepted: torch.Tensor,
-                        rejected: torch.Tensor, actual: torch.Tensor, predicted: torch.Tensor
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
+def gain_damping_update(mu: torch.Tensor, nu: torch.Tensor, run: torch.Tensor,
+                        accepted: torch.Tensor, rejected: torch.Tensor, actual: torch.Tensor,
+                        predicted: torch.Tensor, run_max: float = 1.0
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Nielsen's LM damping update (Madsen, Nielsen and Tingleff, "Methods for non-linear
     least squares problems", 2004, eq. 3.16 and after), SolverSettings.lm_damping_update
     "gain": an accepted step multiplies the damping by max(1/3, 1 - (2 rho - 1)^3), rho =
     actual / predicted decrease of the sum of squares (rho >= 1: divided by 3; rho = 1/2:
     kept; rho near 0: doubled), floored at 1e-9, and resets nu to 2; each rejection in a
-    row multiplies it by nu and doubles nu (2, 4, 8, ...). Rows that are neither keep both.
-    A prediction that is not positive (rounding at a stationary point) counts as rho = 1.
+    row multiplies it by nu and doubles nu (2, 4, 8, ...). Rows that are neither keep all
+    three. A prediction that is not positive (rounding at a stationary point) counts as
+    rho = 1.
 
-    mu, nu, actual, predicted: (b,) (the decreases of the sum of squares); accepted,
-    rejected: (b,) bool. Returns the new (mu, nu).
+    run_max > 1 (SolverSettings.lm_damping_run) lets good steps in a row take the damping
+    down as rejections in a row take it up: an accepted step with rho >= 3/4 is further
+    divided by run, which then doubles (up to run_max); any other accepted step, and a
+    rejection, sets run back to 1. So good steps in a row divide by 3, 6, 12, ... (at rho
+    near 1), where Nielsen's update divides by at most 3 a step. run_max = 1 is Nielsen's
+    update as published.
+
+    mu, nu, run, actual, predicted: (b,) (the decreases of the sum of squares); accepted,
+    rejected: (b,) bool. Returns the new (mu, nu, run).
     """
     pos = predicted > 0
     ratio = torch.where(pos, actual / torch.where(pos, predicted, torch.ones_like(predicted)),
                         torch.ones_like(actual))
     scale = (1 - (2 * ratio - 1) ** 3).clamp(min=1 / 3)
+    good = accepted & (ratio >= 0.75)
+    scale = torch.where(good, scale / run, scale)
     new_mu = torch.where(accepted, (mu * scale).clamp(min=1e-9),
                          torch.where(rejected, mu * nu, mu))
     new_nu = torch.where(accepted, torch.full_like(nu, 2.0),
                          torch.where(rejected, 2 * nu, nu))
-    return new_mu, new_nu
+    new_run = torch.where(good, (2 * run).clamp(max=run_max),
+                          torch.where(accepted | rejected, torch.ones_like(run), run))
+    return new_mu, new_nu, new_run
 
 
 def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
@@ -1041,6 +1054,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     running = st.running
     mu = torch.full((B,), 1e-3, dtype=LINEAR_ALGEBRA_DTYPE, device=x0.device)
     nu = torch.full_like(mu, 2.0)   # "gain" damping update: the growth after a rejection
+    run = torch.ones_like(mu)       # and the extra divisor of the next good step
     gain = s.lm_damping_update == "gain"
     iters = torch.zeros(B, dtype=torch.long, device=x0.device)
     evals = torch.zeros_like(iters)
@@ -1113,6 +1127,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         step_small = torch.zeros_like(accepted)
         gave_up = torch.zeros_like(accepted)    # a chord step that failed its one trial
         x_new, f_new, m, v = x[ii].clone(), f0.clone(), mu[ii].clone(), nu[ii].clone()
+        u = run[ii].clone()
         r_new = None        # (len(idx), R) constraint residuals at each variant's accepted step
         Fu_new = None       # (len(idx), M) unclamped rows there (for a chord step after it)
         for _ in range(16):
@@ -1171,7 +1186,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             # iteration forms a new Jacobian (the damping is the Jacobian's business)
             gave_up |= todo & chord & ~ok
             if gain:
-                m, v = gain_damping_update(m, v, ok, todo & ~chord & ~ok, f0 - ft, pred)
+                m, v, u = gain_damping_update(m, v, u, ok, todo & ~chord & ~ok, f0 - ft, pred,
+                                              s.lm_damping_run)
             else:
                 m = torch.where(ok, (m / 3).clamp(min=1e-9),
                                 torch.where(todo & ~chord, m * 4, m))
@@ -1183,6 +1199,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                     kept_J[b][2] = Fu_new[j]
         mu[ii] = m
         nu[ii] = v
+        run[ii] = u
         x[ii] = x_new
         vcur[ii] = torch.where(accepted, merit.normalized_violation(r_new), vcur[ii])
         iters[ii] += 1

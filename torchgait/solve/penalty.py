@@ -93,6 +93,16 @@ class SolverSettings:
         Nielsen's update from each accepted step's gain ratio, actual over predicted decrease
         of the sum of squares, and growth by 2, 4, 8, ... over rejections in a row) or
         "fixed" (divided by 3 after every accepted step, multiplied by 4 after a rejection).
+    lm_damping_run: with "gain", good steps in a row (gain ratio >= 3/4) divide the damping
+        by 3, 6, 12, ..., up to 3 lm_damping_run, as rejections in a row multiply it by 2,
+        4, 8, ... (gauss_newton.py `gain_damping_update`); 1 is Nielsen's update, which
+        divides by at most 3 a step. After a run of rejections (a step into the
+        constraints' curvature) Nielsen's damping came back down by 3x an iteration, and
+        the descent's feasibility solves spent most of their iterations there, each step
+        short only for its damping (the level walk: 8 iterations at gain ratios near 1
+        from a damping of 0.97 back to 1e-3). 64 (the default) took three chains of the
+        benchmark's sweep (statures 1.55, 1.679 and 1.85 m, 24 variants) from 1455 to 1296
+        LM iterations, at lower costs on 22 of the 24 (docs/benchmark_notes.md).
     lm_row_scale: in the LM solves without a cost (the feasibility phase and the homotopy,
         kinematic and polish phases: a zero residual within tolerance is their end), each
         constraint row of the least squares is weighted by min(1, sqrt(lm_row_scale /
@@ -182,6 +192,7 @@ class SolverSettings:
     lm_damping: str = "adaptive"
     lm_damping_switch: float = 10.0
     lm_damping_update: str = "gain"
+    lm_damping_run: float = 64.0
     lm_row_scale: float = 1e4
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
@@ -213,6 +224,9 @@ class SolverSettings:
                              + ", ".join(map(repr, LM_DAMPING_UPDATES)))
         if not self.lm_damping_switch > 0:
             raise ValueError(f"lm_damping_switch = {self.lm_damping_switch!r}: must be > 0")
+        if not self.lm_damping_run >= 1:
+            raise ValueError(f"lm_damping_run = {self.lm_damping_run!r}: must be >= 1 "
+                             "(1: Nielsen's update)")
         if not (isinstance(self.descent_cycles, int) and self.descent_cycles >= 0):
             raise ValueError(f"descent_cycles = {self.descent_cycles!r}: must be an integer >= 0"
                              " (0: no descent phase)")
