@@ -198,7 +198,9 @@ def test_descent_target_stops_the_descent_where_the_cost_reaches_it(monkeypatch)
     """solver.descent_target: a variant stops descending at its first kept cycle whose cost
     is at or below the target, so its motion is that cycle's (the default run's path up to
     there, with fewer iterations); a target above the feasible motion's cost takes no
-    cycle and no full phase (the motion is the feasibility phase's)."""
+    cycle and no full phase (the motion is the feasibility phase's). The target's logic does
+    not depend on the LM's damping update; with Nielsen's (lm_damping_run 1) this small
+    walk keeps at least two cycles, which the first assertion needs."""
     import importlib
     from dataclasses import replace
 
@@ -211,6 +213,7 @@ def test_descent_target_stops_the_descent_where_the_cost_reaches_it(monkeypatch)
     P = _small_problem(load_skeleton(),
                       settings=ProblemSettings(segments_per_stage=3, samples_per_segment=1))
     x0 = initial_guess(P)
+    nielsen = SolverSettings(lm_damping_run=1.0)
     calls = []
     lm = gn.solve_batch_lm
 
@@ -220,7 +223,7 @@ def test_descent_target_stops_the_descent_where_the_cost_reaches_it(monkeypatch)
         return res
 
     monkeypatch.setattr(gn, "solve_batch_lm", traced)
-    full = solve_phases(P, x0, SolverSettings())
+    full = solve_phases(P, x0, nielsen)
     feas = calls[0][1]
     cycles = [r for stop, r in calls if stop]
     kept = []
@@ -230,15 +233,15 @@ def test_descent_target_stops_the_descent_where_the_cost_reaches_it(monkeypatch)
         if r.status[0] == "converged" and float(r.cost[0]) < best:
             best = float(r.cost[0])
             kept.append(r)
-    assert len(kept) >= 2, "the default descent kept fewer than two cycles"
+    assert len(kept) >= 2, "the descent kept fewer than two cycles"
     first = kept[0]
     calls.clear()
-    stopped = solve_phases(P, x0, SolverSettings(descent_target=float(first.cost[0])))
+    stopped = solve_phases(P, x0, replace(nielsen, descent_target=float(first.cost[0])))
     assert torch.equal(stopped.x, first.x) and stopped.status == ["converged"]
     assert float(stopped.cost[0]) == float(first.cost[0]) > float(full.cost[0])
     assert int(stopped.iterations[0]) < int(full.iterations[0])
     calls.clear()
-    none = solve_phases(P, x0, SolverSettings(descent_target=1e9))
+    none = solve_phases(P, x0, replace(nielsen, descent_target=1e9))
     assert not any(stop for stop, _ in calls), "a cycle ran with the target met"
     assert len(calls) == 1                                  # no full phase either
     assert torch.equal(none.x, calls[0][1].x) and none.status == ["converged"]

@@ -331,14 +331,17 @@ def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):
     the envelope factorisation's rounding gives 104 against 111 (60 / 34 / 10 against
     53 / 47 / 11), the first variant's path lengthened by its rounding alone. With the
     constraint rows unweighted (lm_row_scale 0), as when it was written: a claim about
-    the damping's scaling of the tolerance-scaled rows."""
+    the damping's scaling of the tolerance-scaled rows. With the damping's runs
+    (lm_damping_run 64, the default since 338a0df) 83 against 233 (40 / 33 / 10 against
+    138 / 82 / 13), Marquardt's first variant past the old budget of 100; with
+    lm_damping_run 1, Nielsen's update, still 73 against 185."""
     P = small_problem(skel, slopes=(0.0, 0.15, 0.3),
                       settings=ProblemSettings(segments_per_stage=2, samples_per_segment=1,
                                                cost_weights={}))
     x0 = initial_guess(P)
     its = {}
     for mode in ("marquardt", "adaptive"):
-        res = solve_batch_lm(P, x0, SolverSettings(lm_damping=mode, max_iter=100,
+        res = solve_batch_lm(P, x0, SolverSettings(lm_damping=mode, max_iter=200,
                                                    lm_factor="dense", lm_row_scale=0.0))
         assert res.status == ["converged"] * 3, mode
         its[mode] = res.iterations
