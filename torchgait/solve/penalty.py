@@ -101,10 +101,10 @@ class SolverSettings:
         the descent's feasibility solves spent most of their iterations there, each step
         short only for its damping (the level walk: 8 iterations at gain ratios near 1
         from a damping of 0.97 back to 1e-3). 64 (the default): the benchmark's B = 64
-        along chains took 3315 variant-iterations against 3547 and 282.1 against 293.7 s
-        side by side, all converged, the costs lower on 46 of the 64 (5.8 times lower in
-        geometric mean); the 15 feasibility phases alone 294 against 298 iterations
-        (docs/benchmark_notes.md).
+        along chains took 3315 variant-iterations against 3547, 282.1 against 293.7 s and
+        223.0 against 243.2 s in two pairs side by side, all converged, the costs lower on
+        46 of the 64 (5.8 times lower in geometric mean); the 15 feasibility phases alone
+        294 against 298 iterations (docs/benchmark_notes.md).
     lm_row_scale: in the LM solves without a cost (the feasibility phase and the homotopy,
         kinematic and polish phases: a zero residual within tolerance is their end), each
         constraint row of the least squares is weighted by min(1, sqrt(lm_row_scale /
