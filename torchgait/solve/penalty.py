@@ -100,7 +100,7 @@ class SolverSettings:
         constraints' curvature) Nielsen's damping came back down by 3x an iteration, and
         the descent's feasibility solves spent most of their iterations there, each step
         short only for its damping (the level walk: 8 iterations at gain ratios near 1
-        from a damping of 0.97 back to 1e-3). 64 (the default): the benchmark's B = 64
+        from a damping of 0.97 back to 1.4e-3). 64 (the default): the benchmark's B = 64
         along chains took 3315 variant-iterations against 3547, 282.1 against 293.7 s and
         223.0 against 243.2 s in two pairs side by side, all converged, the costs lower on
         46 of the 64 (5.8 times lower in geometric mean); the 15 feasibility phases alone
