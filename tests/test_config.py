@@ -177,6 +177,8 @@ BAD = {
                          ["discretization.tolerances.zmpp = 0.001", "did you mean 'zmp'?"]),
     "tolerance 0": ({"discretization": {"tolerances": {"zmp": 0}}},
                     ["discretization.tolerances.zmp = 0", "> 0"]),
+    "yaw rows": ({"discretization": {"yaw_rows": "square"}},
+                 ["discretization.yaw_rows = 'square'", "must be one of 'split', 'abs'"]),
     "unknown method": ({"solver": {"method": "newton"}},
                        ["solver.method = 'newton'", "must be one of 'al', 'penalty'"]),
     "unknown lm jacobian": ({"solver": {"lm_jacobian": "reverse"}},
@@ -319,6 +321,14 @@ def test_cost_scale_reaches_the_solver_and_must_be_positive(tmp_path):
     for bad in ("0", "-1", "'small'"):
         with pytest.raises(ConfigError, match=r"solver.cost_scale = .*must be a number > 0"):
             load_config(_write(tmp_path, f"solver: {{cost_scale: {bad}}}\n"))
+
+
+def test_yaw_rows_reach_the_problem():
+    from torchgait.api import problem_settings
+
+    assert problem_settings(config_from_dict({})).yaw_rows == "split"
+    cfg = config_from_dict({"discretization": {"yaw_rows": "abs"}})
+    assert cfg.discretization.yaw_rows == "abs" and problem_settings(cfg).yaw_rows == "abs"
 
 
 # --------------------------------------------------------------------------- paths

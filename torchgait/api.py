@@ -46,7 +46,7 @@ def problem_settings(cfg: RunConfig) -> ProblemSettings:
     return ProblemSettings(segments_per_stage=d.segments_per_stage,
                            samples_per_segment=d.samples_per_segment,
                            cost_weights=cfg.cost.weights(), tolerances=dict(d.tolerances),
-                           utp_top=cfg.cost.utp_top)
+                           utp_top=cfg.cost.utp_top, yaw_rows=d.yaw_rows)
 
 
 def solver_settings(cfg: RunConfig) -> SolverSettings:

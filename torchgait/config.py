@@ -13,7 +13,8 @@ dataclass field below. Sections and what they hold:
     gait            d_min [s], y_max [N m], max_total_time [s]
     cost            weights of the cost terms utp, joint_acceleration, total_time;
                     utp_top (spine3 | shoulders), the upper end of the UTP trunk line
-    discretization  segments_per_stage, samples_per_segment, tolerances {family: tol}
+    discretization  segments_per_stage, samples_per_segment, tolerances {family: tol},
+                    yaw_rows (split | abs: the yaw bound's residual rows)
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
                     hinge), lm_jacobian (pointwise | colours | direct), lm_factor
                     (envelope | dense), lm_damping
@@ -213,11 +214,13 @@ class CostSection:
 
 @dataclass(frozen=True)
 class DiscretizationSection:
-    """Spline segments per stage, samples per segment, {family: tolerance} overrides."""
+    """Spline segments per stage, samples per segment, {family: tolerance} overrides, and
+    the yaw bound's residual rows (split | abs; gait/problem.py ProblemSettings.yaw_rows)."""
 
     segments_per_stage: int = 6
     samples_per_segment: int = 1
     tolerances: dict[str, float] = field(default_factory=dict)
+    yaw_rows: str = "split"
 
 
 @dataclass(frozen=True)
@@ -587,6 +590,7 @@ _SCHEMA: dict[str, Any] = {
         "segments_per_stage": _int(1),
         "samples_per_segment": _int(1),
         "tolerances": _Entries(_POSITIVE, CONSTRAINT_FAMILIES, "constraint family"),
+        "yaw_rows": _choice("split", "abs"),
     },
     "solver": {
         "method": _choice("al", "penalty"),

@@ -202,8 +202,23 @@ def test_friction_sign():
 
 
 def test_yaw_moment_sign():
-    r = C.yaw_moment(v(-2.0, 0.5, 1.0)[None], v(1.0))
+    r = C.yaw_moment(v(-2.0, 0.5, 1.0)[None], v(1.0), "abs")
     assert r.tolist() == [[1.0, -0.5, 0.0]]
+
+
+def test_yaw_moment_split_rows_are_the_two_bounds_and_give_the_abs_violation():
+    yaw = v(-2.0, 0.5, 1.0, 0.0)[None]
+    r = C.yaw_moment(yaw, v(1.0))           # the default: split
+    assert r.tolist() == [[-3.0, -0.5, 0.0, -1.0, 1.0, -1.5, -2.0, -1.0]]
+    # the larger of each pair is the abs row, so every sample's violation is the same
+    a = C.yaw_moment(yaw, v(1.0), "abs")
+    assert torch.equal(r.view(1, 2, -1).max(1).values, a)
+    # linear in the yaw moment, where the abs row's derivative flips at 0
+    y = torch.tensor([[1e-3, -1e-3]], dtype=F64, requires_grad=True)
+    g, = torch.autograd.grad(C.yaw_moment(y, v(0.01)).sum(), y)
+    assert g.tolist() == [[0.0, 0.0]]       # +1 from the upper row, -1 from the lower
+    with pytest.raises(ValueError, match="yaw rows = 'square'"):
+        C.yaw_moment(yaw, v(1.0), "square")
 
 
 def test_toe_target_and_static_ends():

@@ -310,6 +310,38 @@ def test_bad_settings_raise():
         ProblemSettings(static_ends="soft")
     with pytest.raises(ValueError, match="unknown constraint family"):
         ProblemSettings(families=("zmp", "nope"))
+    with pytest.raises(ValueError, match=r"yaw_rows = 'square': allowed \['split', 'abs'\]"):
+        ProblemSettings(yaw_rows="square")
+
+
+def test_split_yaw_rows_keep_every_violation_and_name_the_bound(skel, x_guess):
+    # the yaw bound as two rows per sample (the default) or as |Y_D| - Y_max: the same
+    # constraint, so the same violations, cost and yaw moment; only the yaw rows differ
+    P = {rows: make_problem(skel, settings=replace(SMALL, yaw_rows=rows))
+         for rows in ("split", "abs")}
+    with torch.no_grad():
+        ev = {rows: p.evaluate(x_guess) for rows, p in P.items()}
+    assert ev["split"].residuals["yaw"].shape == (3, 2 * P["split"].N)
+    assert ev["abs"].residuals["yaw"].shape == (3, P["abs"].N)
+    assert torch.equal(ev["split"].yaw, ev["abs"].yaw)
+    y, ymax = ev["split"].yaw, P["split"].y_max[:, None]
+    assert torch.equal(ev["split"].residuals["yaw"], torch.cat([y - ymax, -y - ymax], 1))
+    for k in ev["abs"].residuals:
+        if k != "yaw":
+            assert torch.equal(ev["split"].residuals[k], ev["abs"].residuals[k]), k
+    va, vs = P["abs"].violations(ev["abs"]), P["split"].violations(ev["split"])
+    assert va.keys() == vs.keys()
+    for k in va:
+        assert torch.equal(vs[k], va[k]), k
+    assert float(va["yaw"][0]) > 0          # the guess passes the bound of variant 0
+    for b in range(3):
+        ws, wa = P["split"].worst_locations(ev["split"], b), P["abs"].worst_locations(ev["abs"], b)
+        assert ws["yaw"]["value"] == wa["yaw"]["value"]
+        if wa["yaw"]["value"] > 0:
+            j = ws["yaw"]["sample"]
+            assert j == wa["yaw"]["sample"] and wa["yaw"]["item"] is None
+            side = "above +Y_max" if float(y[b, j]) > 0 else "below -Y_max"
+            assert ws["yaw"]["item"] == side
 
 
 def test_bad_d_min_raises(skel):

@@ -288,28 +288,36 @@ def test_row_weights_leave_solves_with_a_cost_alone(skel):
     assert not torch.equal(a.x, b.x)
 
 
-def test_row_weights_halve_the_030_inclines_feasibility_phase():
-    """The paper's 0.30 incline (configs/slope_030.yaml), its feasibility phase from the
-    guess: with the rows weighted (lm_row_scale 1e4, the default) it converges in under half
-    the LM iterations it takes with the rows as their tolerances scale them (lm_row_scale
-    0), and in at most 30. Measured under five roundings of the same code (two machines,
+def _feasibility_030(yaw_rows: str):
+    """The paper's 0.30 incline (configs/slope_030.yaml) with the yaw bound's rows
+    `yaw_rows`: its feasibility problem, the guess and the config's solver settings."""
+    from torchgait.api import _phase_problem, build_problem, solver_settings
+    from torchgait.config import expand_variants, load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "slope_030.yaml")
+    cfg = replace(cfg, discretization=replace(cfg.discretization, yaw_rows=yaw_rows))
+    P = build_problem(expand_variants(cfg))
+    assert P.settings.yaw_rows == yaw_rows
+    return _phase_problem(P, cost_weights={}), initial_guess(P), solver_settings(cfg)
+
+
+def test_row_weights_halve_the_030_inclines_feasibility_phase_with_abs_yaw_rows():
+    """The paper's 0.30 incline, its feasibility phase from the guess, with the yaw bound as
+    one row |Y_D| - Y_max per sample (yaw_rows "abs", the formulation these figures were
+    measured in): with the rows weighted (lm_row_scale 1e4) it converges in under half the
+    LM iterations it takes with the rows as their tolerances scale them (lm_row_scale 0),
+    and in at most 30. Measured under five roundings of the same code (two machines,
     MKL_CBWR=COMPATIBLE, ATEN_CPU_CAPABILITY=default, one thread): 19 / 47, 18 / 73, 21 / 74,
     18 / 184, 13 / 32. Over the three walks and the 12 sweep variants, 235 against 722
     iterations in all on one machine and 298 against 801 on the other
     (docs/benchmark_notes.md). The level walk is not the test: its unweighted path took 46
     iterations on the first machine and 16 on the second (14 weighted on both). On small
     problems without that stall the weights do not pay: the one-step walk on three slopes,
-    2 or 4 segments per stage, took 103 against 76 and 65 against 29 iterations."""
-    from torchgait.api import _phase_problem, build_problem, solver_settings
-    from torchgait.config import expand_variants, load_config
-
-    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "slope_030.yaml")
-    P = build_problem(expand_variants(cfg))
-    x0 = initial_guess(P)
-    Pf = _phase_problem(P, cost_weights={})
-    s = solver_settings(cfg)
-    res = solve_batch_lm(Pf, x0, s)
-    assert s.lm_row_scale == 1e4 and res.status == ["converged"]
+    2 or 4 segments per stage, took 103 against 76 and 65 against 29 iterations. With the
+    split yaw rows (the default) the stall is gone and so is the weights' gain (below)."""
+    Pf, x0, s = _feasibility_030("abs")
+    res = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=1e4))
+    assert res.status == ["converged"]
     its = int(res.iterations[0])
     assert its <= 30, its
     # unweighted, the phase has not converged in twice as many (its budget, to keep the
@@ -317,6 +325,25 @@ def test_row_weights_halve_the_030_inclines_feasibility_phase():
     res0 = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=0.0, max_iter=2 * its - 1))
     assert res0.status == ["max_iter"] and int(res0.iterations[0]) == 2 * its - 1, \
         (its, res0.status, res0.iterations)
+
+
+def test_split_yaw_rows_end_the_030_inclines_feasibility_stall_without_row_weights():
+    """The same feasibility phase with the yaw bound as two rows per sample, Y_D - Y_max
+    and -Y_D - Y_max (yaw_rows "split", the default), and the rows unweighted: it converges
+    in at most 20 LM iterations (11 measured), where the abs rows, unweighted, have not
+    converged in twice as many (32 to 184 under the roundings above). A solved walk's yaw
+    moment sits at +Y_max or -Y_max at most samples, 10 tolerances apart, so the LM's steps
+    cross Y_D = 0, where the abs row's derivative flips sign and its linearisation is wrong;
+    the split rows are linear in Y_D."""
+    Pf, x0, s = _feasibility_030("split")
+    res = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=0.0))
+    assert res.status == ["converged"]
+    its = int(res.iterations[0])
+    assert its <= 20, its
+    Pa, xa, sa = _feasibility_030("abs")
+    assert torch.equal(xa, x0)              # the same guess: the rows do not move it
+    res_abs = solve_batch_lm(Pa, xa, replace(sa, lm_row_scale=0.0, max_iter=2 * its))
+    assert res_abs.status == ["max_iter"], (its, res_abs.iterations)
 
 
 def test_adaptive_damping_reaches_feasibility_in_fewer_iterations(skel):

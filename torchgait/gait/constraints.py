@@ -106,9 +106,26 @@ def static_ends(qd_ends: torch.Tensor) -> torch.Tensor:
     return qd_ends.flatten(1)
 
 
-def yaw_moment(yaw: torch.Tensor, y_max: torch.Tensor) -> torch.Tensor:
-    """|Y_D| - Y_max <= 0 (Eq. 33 written in N m rather than its square). yaw: (B, N); y_max: (B,)."""
-    return yaw.abs() - y_max[:, None]
+YAW_ROWS = ("split", "abs")
+
+
+def yaw_moment(yaw: torch.Tensor, y_max: torch.Tensor, rows: str = "split") -> torch.Tensor:
+    """|Y_D| <= Y_max (Eq. 33, written in N m rather than its square) as residual rows <= 0.
+
+    yaw: (B, N); y_max: (B,). rows "split" (the default): (B, 2N), Y_D - Y_max at every
+    sample, then -Y_D - Y_max; "abs": (B, N), |Y_D| - Y_max. Both give the same violation at
+    every sample (the larger of a split pair is the abs row). Y_max is small (the paper's
+    0.01 N m, ten tolerances), so a solved walk's yaw moment sits at one bound or the other
+    at most samples and a step that moves it by more than Y_max crosses Y_D = 0, where the
+    abs row's derivative flips sign: its linearisation, the LM's model, is then wrong by up
+    to twice the change. Each split row is linear in Y_D, and the active-set step sees the
+    opposite bound as its own row (docs/benchmark_notes.md, "The yaw bound as two rows").
+    """
+    if rows == "split":
+        return torch.cat([yaw - y_max[:, None], -yaw - y_max[:, None]], -1)
+    if rows == "abs":
+        return yaw.abs() - y_max[:, None]
+    raise ValueError(f"yaw rows = {rows!r}: allowed {', '.join(map(repr, YAW_ROWS))}")
 
 
 def friction(tangential: torch.Tensor, normal: torch.Tensor, mu: torch.Tensor,

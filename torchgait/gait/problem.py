@@ -56,6 +56,10 @@ class ProblemSettings:
         step means a similar displacement for every coordinate; "none" uses raw units.
     utp_top: the upper end of Eq. 27's trunk line, a key of UTP_TOPS: "spine3" (the paper's
         x_sp3, default) or "shoulders" (the midpoint of the shoulder joint centres).
+    yaw_rows: the yaw bound's residual rows (constraints.yaw_moment): "split" (default),
+        Y_D - Y_max and -Y_D - Y_max at every sample, or "abs", |Y_D| - Y_max. The same
+        constraint and the same violations; the split rows are linear in Y_D, which the
+        LM's steps follow better (B = 64 along chains of slopes: 0.60 of the iterations).
     inertia_scale: factor on the segment accelerations in the ZMP, yaw and friction wrench
         (Eqs. 1-8): 1 is the paper's dynamics, 0 the quasi-static walk in which the ZMP is the
         COM's projection along gravity. Values in between give the homotopy of the solver's
@@ -71,6 +75,7 @@ class ProblemSettings:
     dof_scale: str = "lever"
     inertia_scale: float = 1.0
     utp_top: str = "spine3"
+    yaw_rows: str = "split"
 
     def __post_init__(self):
         for k in ("segments_per_stage", "samples_per_segment"):
@@ -88,6 +93,8 @@ class ProblemSettings:
             raise ValueError(f"static_ends = {self.static_ends!r}: allowed 'exact' or 'constraint'")
         if self.utp_top not in UTP_TOPS:
             raise ValueError(f"utp_top = {self.utp_top!r}: allowed {list(UTP_TOPS)}")
+        if self.yaw_rows not in C.YAW_ROWS:
+            raise ValueError(f"yaw_rows = {self.yaw_rows!r}: allowed {list(C.YAW_ROWS)}")
         if self.dof_scale not in ("lever", "none"):
             raise ValueError(f"dof_scale = {self.dof_scale!r}: allowed 'lever' or 'none'")
         for k in list(self.tolerances) + list(self.families):
@@ -475,7 +482,7 @@ class GaitProblem:
         if "static_acceleration" in fam:
             res["static_acceleration"] = C.static_ends(qdd[:, [0, -1]])
         if "yaw" in fam:
-            res["yaw"] = C.yaw_moment(body.yaw, self.y_max)
+            res["yaw"] = C.yaw_moment(body.yaw, self.y_max, s.yaw_rows)
         if "friction" in fam:
             res["friction"] = C.friction(body.tangential, body.normal, self.mu, self.weight)
         if "contact_slip" in fam:
@@ -523,7 +530,8 @@ class GaitProblem:
 
         Each dict has `value` (the max violation, in the family's unit), `item` (what is
         violated: a foot point and axis, a DOF and bound, a BOS edge, a toe coordinate, a
-        stage; None for the scalar yaw and friction rows), and for the families defined at
+        stage; for the yaw, which bound it passes with split rows, else None, as for the
+        friction rows), and for the families defined at
         samples `sample`, `time` [s] and `stage`. A family with no violation gets value 0
         and no location. This is what a stalled solve's summary reports besides its
         per-family maxima, so that a user sees at which instant and on which point or joint
@@ -564,6 +572,9 @@ class GaitProblem:
             elif fam in ("static_velocity", "static_acceleration"):
                 end, d = divmod(i, D)
                 loc.update(at(N - 1 if end else 0), item=dn[d])
+            elif fam == "yaw" and self.settings.yaw_rows == "split":
+                side, j = divmod(i, N)
+                loc.update(at(j), item=("above +Y_max", "below -Y_max")[side])
             elif fam in ("yaw", "friction"):
                 loc.update(at(i), item=None)
             elif fam in ("contact_slip", "contact_drift"):

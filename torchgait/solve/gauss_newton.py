@@ -157,7 +157,7 @@ def _structure_key(P) -> tuple:
     """What a residual vector's sparsity pattern depends on (not the bodies' sizes, the
     slope, the targets or the weights; the UTP line's upper end moves the cost rows'): the
     model's names and topology (which frame carries what, the joint types and axes), the
-    stage sequence, the discretisation and the families."""
+    stage sequence, the discretisation, the families and the yaw bound's rows."""
     s, sk = P.settings, P.skel
     topology = tuple(tuple(t.tolist()) for t in (sk.dof_parent, sk.dof_type, sk.segment_frame,
                                                  sk.point_frame))
@@ -165,7 +165,7 @@ def _structure_key(P) -> tuple:
     return (sk.dof_names, sk.segment_names, sk.point_names, topology, axes,
             tuple(P.plan.stages),
             s.segments_per_stage, s.samples_per_segment, tuple(s.families), s.static_ends,
-            s.utp_top, P.n_var, str(sk.dtype), str(sk.device))
+            s.utp_top, s.yaw_rows, P.n_var, str(sk.dtype), str(sk.device))
 
 
 def pattern_holds(problem, x: torch.Tensor, outer, pattern: torch.Tensor, seed: int = 0,
