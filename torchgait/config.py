@@ -243,7 +243,7 @@ class SolverSection:
     lm_damping_switch: float = 10.0
     lm_damping_update: str = "gain"
     lm_damping_run: float = 64.0
-    lm_row_scale: float = 1e4
+    lm_row_scale: float = 0.0
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
     kinematic_phase: bool = False

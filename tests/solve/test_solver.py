@@ -278,7 +278,7 @@ def test_row_weights_leave_solves_with_a_cost_alone(skel):
     lm_row_scale changes nothing, to the bit; without it, it changes the path."""
     P = small_problem(skel)
     x0 = initial_guess(P)
-    s = SolverSettings(max_iter=8)
+    s = SolverSettings(max_iter=8, lm_row_scale=1e4)    # on (the default is 0: off)
     a = solve_batch_lm(P, x0, s)
     b = solve_batch_lm(P, x0, replace(s, lm_row_scale=0.0))
     assert torch.equal(a.x, b.x)

@@ -112,11 +112,15 @@ class SolverSettings:
         Jacobian of the solve (gauss_newton.py `row_weights`): the yaw moment's rows, whose
         gradients reach 1e6, no longer damp away the steps of the contact rows (1e3). The
         feasible set is the same; the convergence test and the multipliers' updates see the
-        unweighted residuals. 1e4 (the default) took the feasibility phases of the three
+        unweighted residuals. With the yaw bound as one row |Y_D| - Y_max per sample
+        (ProblemSettings.yaw_rows "abs"), 1e4 took the feasibility phases of the three
         walks and the 12 sweep variants from 722 to 235 LM iterations in all (from 801 to
-        298 on a machine whose rounding drew other paths); 0: off (every
-        row as its tolerance scales it). The solves with a cost (full phase, descent)
-        are not weighted.
+        298 on a machine whose rounding drew other paths). With the split yaw rows (the
+        default) the stall those weights worked around is gone, and unweighted rows do
+        better: 210 against 268 iterations for those 15 phases, and at B = 64 along chains
+        of slopes 1847 against 1997 variant-iterations at costs 26 times lower in geometric
+        mean. 0 (the default): off, every row as its tolerance scales it. The solves with a
+        cost (full phase, descent) are not weighted.
     lm_geodesic: > 0 adds the geodesic acceleration to each LM trial step where its size
         relative to the step is at most this (Transtrum and Sethna's alpha, e.g. 0.75);
         0 (the default) leaves the step as it is.
@@ -195,7 +199,7 @@ class SolverSettings:
     lm_damping_switch: float = 10.0
     lm_damping_update: str = "gain"
     lm_damping_run: float = 64.0
-    lm_row_scale: float = 1e4
+    lm_row_scale: float = 0.0
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
     descent_cycles: int = 8
