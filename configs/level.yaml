@@ -57,3 +57,5 @@ cost:
 discretization:
   segments_per_stage: 6       # the paper: 1
   samples_per_segment: 1      # the paper: 6 (so 6 samples per stage either way)
+  yaw_rows: split             # |yaw moment| <= y_max as two rows per sample, linear in the
+                              # moment (abs: one row |Y_D| - y_max, kinked at 0)
