@@ -187,7 +187,9 @@ class SurfaceSection:
 
 @dataclass(frozen=True)
 class GaitSection:
-    """d_min: minimum stage duration [s]; y_max: yaw moment bound [N m]; max_total_time [s]."""
+    """d_min: minimum stage duration [s]; y_max: yaw moment bound [N m]; max_total_time [s]:
+    reserved, not supported yet (a config that sets it is refused rather than solved without
+    the bound; the walk's duration is free, and cost.total_time prices it)."""
 
     d_min: float = 0.1
     y_max: float = 0.01
@@ -687,6 +689,7 @@ _NOT_SWEPT = {
     "plan.first_stance": "first_stance changes the problem structure (the stage sequence); "
                          "write one config per first_stance",
     "name": "variant names are made from the swept values",
+    "gait.max_total_time": "not supported yet (see gait.max_total_time)",
 }
 _SWEEPABLE = ("model.anthropometry.", "plan.", "surface.", "gait.")
 
@@ -857,6 +860,10 @@ def _build(data, ctx: _Ctx, *, path, default_name) -> RunConfig:
         ctx, "model.file", model_file, lambda: [ctx.base_dir or Path.cwd(), REPO_CONFIGS],
         "a model YAML file")
     _check_workers(ctx, sections["run"])
+    if sections["gait"].max_total_time is not None:
+        ctx.fail("gait.max_total_time", sections["gait"].max_total_time,
+                 "not supported yet: no constraint bounds the walk's total time (it is free; "
+                 "cost.total_time prices it); remove the key or set it to null")
     sweep = _sweep(ctx, data.get("sweep"))
     _check_continuation(ctx, sections["solver"].continuation, sweep)
     return RunConfig(name=name, **sections, sweep=sweep, path=path, model_path=model_path)
