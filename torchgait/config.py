@@ -10,7 +10,7 @@ dataclass field below. Sections and what they hold:
     plan            n_steps, first_stance, start_toe / end_toe (LT1 targets [m]),
                     step_length / step_width (optional targets for the initial guess)
     surface         slope, slope_unit, friction
-    gait            d_min [s], y_max [N m], max_total_time [s]
+    gait            d_min [s], y_max [N m], max_total_time [s] (reserved: refused if set)
     cost            weights of the cost terms utp, joint_acceleration, total_time;
                     utp_top (spine3 | shoulders), the upper end of the UTP trunk line
     discretization  segments_per_stage, samples_per_segment, tolerances {family: tol},

@@ -59,7 +59,9 @@ class ProblemSettings:
     yaw_rows: the yaw bound's residual rows (constraints.yaw_moment): "split" (default),
         Y_D - Y_max and -Y_D - Y_max at every sample, or "abs", |Y_D| - Y_max. The same
         constraint and the same violations; the split rows are linear in Y_D, which the
-        LM's steps follow better (B = 64 along chains of slopes: 0.60 of the iterations).
+        LM's steps follow better (with them and the rows unweighted, solver.lm_row_scale 0,
+        B = 64 along chains of slopes took 0.557 of the iterations at costs 10 times lower
+        in geometric mean; docs/benchmark_notes.md).
     inertia_scale: factor on the segment accelerations in the ZMP, yaw and friction wrench
         (Eqs. 1-8): 1 is the paper's dynamics, 0 the quasi-static walk in which the ZMP is the
         COM's projection along gravity. Values in between give the homotopy of the solver's
