@@ -452,15 +452,16 @@ def test_to_dict_round_trip(name):
 # --------------------------------------------------------------------------- consistency
 
 def test_names_match_the_torch_side():
-    from torchgait.gait.constraints import FAMILIES
+    from torchgait.gait.constraints import FAMILIES, YAW_ROWS
     from torchgait.gait.problem import COST_TERMS, ProblemSettings
     from torchgait.solve.penalty import SolverSettings
 
     assert C.CONSTRAINT_FAMILIES == tuple(FAMILIES)
     assert C.COST_TERMS == tuple(COST_TERMS)
+    assert C.YAW_ROWS == YAW_ROWS
     d, ps = C.DiscretizationSection(), ProblemSettings()
-    assert (d.segments_per_stage, d.samples_per_segment) == (ps.segments_per_stage,
-                                                              ps.samples_per_segment)
+    assert (d.segments_per_stage, d.samples_per_segment, d.yaw_rows) == (
+        ps.segments_per_stage, ps.samples_per_segment, ps.yaw_rows)
     assert C.CostSection().weights() == ps.cost_weights
     ss = SolverSettings()
     shared = {f.name for f in dataclasses.fields(C.SolverSection)} & {

@@ -57,8 +57,9 @@ here reads it as the float it looks like (YAML 1.2), as users expect.
 
 This module must stay importable without torch (the CLI imports it for a fast
 --help): plain Python and PyYAML only. The names of the constraint families and
-cost terms are therefore repeated here; tests/test_config.py checks that they
-match torchgait.gait.constraints.FAMILIES and torchgait.gait.problem.COST_TERMS.
+cost terms (and the yaw rows' forms) are therefore repeated here; tests/test_config.py
+checks that they match torchgait.gait.constraints.FAMILIES (and YAW_ROWS) and
+torchgait.gait.problem.COST_TERMS.
 """
 
 from __future__ import annotations
@@ -84,12 +85,14 @@ __all__ = [
 
 REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
-# mirrors of torchgait.gait.constraints.FAMILIES / torchgait.gait.problem.COST_TERMS (no torch here)
+# mirrors of torchgait.gait.constraints.FAMILIES / YAW_ROWS and torchgait.gait.problem.COST_TERMS
+# (no torch here)
 CONSTRAINT_FAMILIES = ("zmp", "fca", "joint_limits", "toe_target", "static_velocity",
                        "static_acceleration", "yaw", "friction", "contact_slip", "contact_height",
                        "contact_drift",
                        "swing_clearance", "duration")
 COST_TERMS = ("utp", "joint_acceleration", "total_time")
+YAW_ROWS = ("split", "abs")
 
 # short names of sweep axes -> key paths
 SWEEP_ALIASES = {
@@ -592,7 +595,7 @@ _SCHEMA: dict[str, Any] = {
         "segments_per_stage": _int(1),
         "samples_per_segment": _int(1),
         "tolerances": _Entries(_POSITIVE, CONSTRAINT_FAMILIES, "constraint family"),
-        "yaw_rows": _choice("split", "abs"),
+        "yaw_rows": _choice(*YAW_ROWS),
     },
     "solver": {
         "method": _choice("al", "penalty"),
