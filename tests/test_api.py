@@ -171,14 +171,14 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase(monkeypatch):
     off = solve_phases(P, x0, SolverSettings(descent_cycles=0))
     steps, restorations = [], []
 
-    def nan_steps(problem, x, settings):
+    def nan_steps(problem, x, settings, jacobians=None):
         steps.append(x.shape[0])
         return torch.full_like(x, float("nan"))
 
     lm = gn.solve_batch_lm
 
-    def short_restorations(problem, x, settings, progress=None):
-        res = lm(problem, x, settings, progress)
+    def short_restorations(problem, x, settings, progress=None, **kw):
+        res = lm(problem, x, settings, progress, **kw)
         if settings.feasible_stop:          # the descent's restorations alone
             restorations.append(res.status)
             res = replace(res, status=["max_iter"] * len(res.status))
@@ -188,7 +188,10 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase(monkeypatch):
     monkeypatch.setattr(gn, "solve_batch_lm", short_restorations)
     late = solve_phases(P, x0, SolverSettings(descent_restore_iter=1))
     assert restorations, "no restoration ran"
-    assert steps, "the descent phase did not run"
+    # the variant misses three cycles from the same motion: its step is formed once and
+    # taken again (x has not moved), at a quarter of the step fraction each time
+    assert steps == [1], steps
+    assert len(restorations) == 3
     assert off.status == late.status == ["converged"]
     assert torch.equal(late.x, off.x)
     assert int(late.iterations[0]) > int(off.iterations[0])
@@ -217,8 +220,8 @@ def test_descent_target_stops_the_descent_where_the_cost_reaches_it(monkeypatch)
     calls = []
     lm = gn.solve_batch_lm
 
-    def traced(problem, x, settings, progress=None):
-        res = lm(problem, x, settings, progress)
+    def traced(problem, x, settings, progress=None, **kw):
+        res = lm(problem, x, settings, progress, **kw)
         calls.append((settings.feasible_stop, res))
         return res
 

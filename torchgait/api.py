@@ -616,7 +616,14 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
     at its first iterate within every tolerance); the result is kept when it meets every
     tolerance at a lower cost. Nothing is lost: a variant's motion only ever changes to a
     feasible one of lower cost, and it stays `converged`. The cycles' iterations and
-    evaluations (the step counts one of each) are added to the variant's. A variant at or
+    evaluations (a step formed counts one of each; a step taken again after a miss none)
+    are added to the variant's.
+
+    The step after a kept cycle comes from that cycle's restoration's last Jacobian (a
+    chord: formed at the iterate before the feasible one, rescaled to the step's weights)
+    and the cost rows at the motion; only a variant's first step, or one after a
+    restoration that kept no Jacobian, forms a Jacobian at its motion
+    (docs/benchmark_notes.md has the figures). A variant at or
     below settings.descent_target stops (or does not start): its path is the one without
     the target, cut there.
     """
@@ -646,23 +653,46 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
                       cost_scale=s.descent_restore_cost_scale, feasible_stop=True)
     changed = False
     rounds = 0
+    lm = s.inner == "lm"
+    # per variant: the Jacobian of its last kept restoration (SolveResult.jacobians), which
+    # its next tangent step takes (`cost_tangent_steps`: a chord, no Jacobian at x), and
+    # its last step, which a cycle after a miss takes again (x has not moved: the same step)
+    chord: list = [None] * B
+    last_dx: list = [None] * B
     while bool(todo.any()):
         rounds += 1
         idx = todo.nonzero().flatten().tolist()
         sub = P.select(idx)
         x = res.x[idx]
-        dx = cost_tangent_steps(sub, x, s)      # the pattern and colouring are cached
+        new = [j for j, b in enumerate(idx) if last_dx[b] is None]
+        dx = torch.empty_like(x)
+        if new:
+            sel = new if len(new) < len(idx) else None
+            dx_new = cost_tangent_steps(sub if sel is None else sub.select(sel),
+                                        x if sel is None else x[sel], s,
+                                        jacobians=[chord[idx[j]] for j in new])
+            for k, j in enumerate(new):
+                dx[j] = dx_new[k]
+                last_dx[idx[j]] = dx_new[k]
+        for j, b in enumerate(idx):
+            if j not in new:
+                dx[j] = last_dx[b]
         # a step that is not finite (a failed factorisation, say) is no step: that variant's
         # restoration starts from its feasible motion, ends there, and the cycle is a miss
         dx = torch.where(torch.isfinite(dx).all(-1, keepdim=True), dx, torch.zeros_like(dx))
         big = dx.abs().max(-1, keepdim=True).values.clamp(min=1e-300)
         dx = dx * (s.max_step / big).clamp(max=1.0)
         a = alpha[idx][:, None].to(x.device)
-        rs = run(sub, x + a * dx, restore, progress=_tagged(progress, f"descent {rounds}"))
+        kw = {"keep_jacobians": True} if lm else {}
+        rs = run(sub, x + a * dx, restore, progress=_tagged(progress, f"descent {rounds}"),
+                 **kw)
         c_new = rs.cost                     # the cost at rs.x (the restoration keeps it)
         for j, b in enumerate(idx):
-            res.iterations[b] += rs.iterations[j] + 1
-            res.evaluations[b] += rs.evaluations[j] + 1
+            # a step formed here counts one iteration and one evaluation; one taken again
+            # after a miss counts none
+            stepped = int(j in new)
+            res.iterations[b] += rs.iterations[j] + stepped
+            res.evaluations[b] += rs.evaluations[j] + stepped
             cycles[b] += 1
             cb, cn = float(cost[b]), float(c_new[j])
             if rs.status[j] == "converged" and math.isfinite(cn) and cn < cb:
@@ -671,6 +701,8 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
                 changed = kept[b] = True
                 alpha[b] = min(1.0, 2 * float(alpha[b]))
                 misses[b] = 0
+                chord[b] = rs.jacobians[j] if rs.jacobians is not None else None
+                last_dx[b] = None
                 if cb - cn < s.descent_rtol * cb or cn <= target:
                     todo[b] = False
             else:

@@ -797,6 +797,49 @@ def test_cost_tangent_steps_lower_the_cost_model_along_the_constraints(skel):
     assert min(ratios) < 0.1            # 0.79 and 0.021 when written
 
 
+def test_cost_tangent_steps_take_a_restorations_jacobian_rescaled_to_their_weights(skel):
+    """The descent's tangent step from a feasibility solve's Jacobian (SolveResult
+    .jacobians: formed at another weight rho and cost_scale) rescales its cost rows by
+    sqrt(cost_scale / settings.cost_scale) and its constraint rows by sqrt(descent_rho /
+    rho): given the Jacobian at x itself, formed at rho 3 and cost_scale 1, it is the step
+    from the Jacobian at x to rounding (a wrong factor on either block moves it by far
+    more). A mix of variants with and without one gets each variant's own step. And
+    solve_batch_lm(keep_jacobians=True) keeps the Jacobian of its last iteration: after one
+    iteration, the one at x0 with the solve's rho."""
+    from dataclasses import replace
+
+    from torchgait.solve.gauss_newton import _wide, cost_tangent_steps, solve_batch_lm
+
+    P = small_problem(skel, slopes=(0.0, 0.15))
+    x = initial_guess(P)
+    x = x + 0.05 * torch.randn(x.shape, generator=torch.Generator().manual_seed(1),
+                               dtype=x.dtype)
+    s = SolverSettings()
+    plain = cost_tangent_steps(P, x, s)
+    other = _LSQ(P, replace(s, cost_scale=1.0))
+    _, r, _ = other.merit.violation_at(x, torch.ones(2, dtype=torch.bool))
+    rho = torch.full((2,), 3.0, dtype=x.dtype)
+    _, Js = other.sparse_jacobian(P, x, torch.zeros_like(r), rho, clamp=False)
+    given = [(other.ordered(_wide(J)), 3.0, 1.0) for J in Js]
+    chord = cost_tangent_steps(P, x, s, jacobians=given)
+    torch.testing.assert_close(chord, plain, rtol=1e-6, atol=1e-9 * float(plain.abs().max()))
+    wrong = cost_tangent_steps(P, x, s, jacobians=[(J, 30.0, 1.0) for J, _, _ in given])
+    assert float((wrong - plain).abs().max()) > 1e-3 * float(plain.abs().max())
+    mixed = cost_tangent_steps(P, x, s, jacobians=[None, given[1]])
+    assert torch.equal(mixed[0], plain[0])
+    torch.testing.assert_close(mixed[1], chord[1])
+    one = solve_batch_lm(P, x, replace(s, max_iter=1), keep_jacobians=True)
+    assert one.jacobians is not None and len(one.jacobians) == 2
+    lsq = _LSQ(P, s)
+    _, J0 = lsq.sparse_jacobian(P, x, torch.zeros_like(r), one.rho, clamp=False)
+    for b in range(2):
+        J, rho_b, cs = one.jacobians[b]
+        assert rho_b == float(one.rho[b]) and cs == s.cost_scale
+        torch.testing.assert_close(J.to_dense(), lsq.ordered(_wide(J0[b])).to_dense(),
+                                   rtol=0, atol=0)
+    assert solve_batch_lm(P, x, replace(s, max_iter=1)).jacobians is None
+
+
 def test_descent_settings_are_validated():
     with pytest.raises(ValueError, match="descent_cycles = -1: must be an integer >= 0"):
         SolverSettings(descent_cycles=-1)

@@ -491,6 +491,17 @@ class _LSQ:
         so the entries are the same to the bit; formed through `residual_of` the forward
         mode makes those passes over the whole compressed Jacobian (134 x 6415 on the
         level walk, 7 MB each) where only its pattern's 108k entries are needed."""
+        self.layout(sub, x, lam, rho)
+        n = x.shape[1]
+        seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
+        seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
+        return compressed_jacobian(sub, x, seeds, lambda ev: self.raw_blocks(sub, ev),
+                                   self.s.lm_jacobian, primal)
+
+    def layout(self, sub, x, lam, rho) -> None:
+        """The structural pattern, its column colours and the sparse Jacobians' entry
+        order for sub's structure (cached across solves; found from a dense Jacobian at x
+        the first time), set on this object once."""
         if self.colors is None:
             key = (_structure_key(sub), tuple(t for t in COST_TERMS
                                               if sub.settings.cost_weights.get(t, 0)))
@@ -504,11 +515,6 @@ class _LSQ:
             # the sparse Jacobians' entries (the pattern's, row-major) in column-major order:
             # their transposes' layout, so the normal equations need no sort (`weighted_normal`)
             self.t_order = torch.argsort(self.nz_cols * self.pattern.shape[0] + self.nz_rows)
-        n = x.shape[1]
-        seeds = torch.zeros(self.n_colors, n, dtype=x.dtype, device=x.device)
-        seeds[self.colors, torch.arange(n, device=x.device)] = 1.0
-        return compressed_jacobian(sub, x, seeds, lambda ev: self.raw_blocks(sub, ev),
-                                   self.s.lm_jacobian, primal)
 
     def _ordering(self) -> dict | None:
         """`_factor_layout` of this problem's pattern (known after its first Jacobian), or
@@ -908,7 +914,7 @@ def gain_damping_update(mu: torch.Tensor, nu: torch.Tensor, run: torch.Tensor,
 
 
 def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
-                       lsq: _LSQ | None = None) -> torch.Tensor:
+                       lsq: _LSQ | None = None, jacobians: list | None = None) -> torch.Tensor:
     """(B, n) steps from x (B, n) that lower each variant's cost and hold its equality
     constraints' linearisation where it is: the descent phase's trial steps
     (api.solve_phases).
@@ -924,22 +930,59 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
     to remove. (The inequalities in the model too, by the active-set sweeps, gave the
     paper's three walks to the bit: the same steps.) problem: the full problem (with its cost). Computed per variant, so a
     step does not depend on the batch; a zero step where the factorisation fails.
+
+    jacobians: None, or per variant None or (J, rho, cost_scale) as in
+    SolveResult.jacobians: the Jacobian of the feasibility solve that reached x, formed at
+    its last iterate before x (a chord). The step then takes its cost and equality rows,
+    rescaled to this step's weights (the cost rows by sqrt(cost_scale / settings
+    .cost_scale), the equalities by sqrt(descent_rho / rho)), with F_c at x from one
+    evaluation, instead of a Jacobian at x. A variant without one gets its Jacobian at x.
     """
     s = settings
     lsq = lsq or _LSQ(problem, s)
     B = x.shape[0]
-    every = torch.ones(B, dtype=torch.bool, device=x.device)
+    jacobians = [None] * B if jacobians is None else list(jacobians)
     with torch.no_grad():
-        _, r, _ = lsq.merit.violation_at(x, every)
         rho = torch.full((B,), s.descent_rho, dtype=x.dtype, device=x.device)
-        Fu, Js = lsq.sparse_jacobian(problem, x, torch.zeros_like(r), rho, clamp=False)
-        Fu, Js = Fu.to(LINEAR_ALGEBRA_DTYPE), [lsq.ordered(_wide(J)) for J in Js]
-        nc = Fu.shape[1] - r.shape[1]
-        Ft = torch.cat([Fu[:, :nc], torch.zeros_like(r)], 1)    # the equalities held
-        always = lsq.always_active(Fu.shape[1])
+        fresh = [b for b in range(B) if jacobians[b] is None]
+        chord = [b for b in range(B) if jacobians[b] is not None]
+        Fu, Js = [None] * B, [None] * B
+        # zero multipliers, one column broadcast over the rows (r + 0 / rho is r)
+        for group in (fresh, chord):
+            if not group:
+                continue
+            gi = torch.tensor(group, device=x.device)
+            sub = problem if len(group) == B else problem.select(group)
+            lam = x.new_zeros(len(group), 1)
+            if group is fresh:
+                F_g, J_g = lsq.sparse_jacobian(sub, x[gi], lam, rho[gi], clamp=False)
+                J_g = [lsq.ordered(_wide(J)) for J in J_g]
+            else:
+                F_g = lsq.residual(sub, x[gi], lam, rho[gi], clamp=False)
+                lsq.layout(sub, x[gi], lam, rho[gi])        # the factor's order (cached)
+                R = lsq.merit.tol.shape[0]
+                nc = F_g.shape[1] - R
+                J_g = []
+                for b in group:
+                    J, rho_J, cs_J = jacobians[b]
+                    scale = torch.cat([
+                        torch.full((nc,), math.sqrt(cs_J / s.cost_scale), dtype=J.dtype,
+                                   device=J.device),
+                        torch.full((R,), math.sqrt(s.descent_rho / rho_J), dtype=J.dtype,
+                                   device=J.device)])
+                    J_g.append(torch.sparse_coo_tensor(
+                        J.indices(), J.values() * scale[J.indices()[0]], J.shape,
+                        check_invariants=False, is_coalesced=True))
+            for j, b in enumerate(group):
+                Fu[b], Js[b] = F_g[j].to(LINEAR_ALGEBRA_DTYPE), J_g[j]
+        M = Fu[0].shape[0]
+        R = lsq.merit.tol.shape[0]
+        nc = M - R
+        always = lsq.always_active(M)
         steps = []
         for b in range(B):
-            JtJ, g = lsq.masked_normal(Js[b], always, Ft[b], lsq.lm_order)
+            Ft = torch.cat([Fu[b][:nc], torch.zeros_like(Fu[b][nc:])])  # the equalities held
+            JtJ, g = lsq.masked_normal(Js[b], always, Ft, lsq.lm_order)
             D = damping_scale(JtJ.diagonal()[None], torch.zeros(1, dtype=JtJ.dtype,
                                                                 device=x.device),
                               "geometric")[0]
@@ -1029,12 +1072,15 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
 
 
 def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = None,
-                   progress=None) -> SolveResult:
+                   progress=None, keep_jacobians: bool = False) -> SolveResult:
     """AL / penalty continuation with a batched Levenberg-Marquardt inner solver.
 
     Same statuses and result as `solve_batch`; `max_inner` counts LM iterations per
     multiplier update, `max_iter` / `max_evals` the totals per variant (a Jacobian counts
-    as one evaluation).
+    as one evaluation). keep_jacobians: the result's `jacobians` holds each variant's last
+    Jacobian (None for a variant that formed none, or whose rows were weighted,
+    SolverSettings.lm_row_scale), which the descent's next tangent step takes
+    (`cost_tangent_steps`).
     """
     s = settings or SolverSettings()
     t_start = time.perf_counter()
@@ -1072,6 +1118,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     # Kinematics of one variant), for its next Jacobian (the kinematics and the dynamics
     # there, 7 of a Jacobian's 50 ms on the level walk); None where there is none yet
     at_x: list = [None] * B
+    last_J: list = [None] * B       # keep_jacobians: (J, rho, cost_scale) per variant
     while bool(running.any()):
         idx = tuple(int(i) for i in running.nonzero().flatten())
         ii = torch.tensor(idx, device=x0.device)
@@ -1099,6 +1146,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 for j, b in enumerate(fresh):
                     kept_J[b] = [lsq.ordered(_wide(Js_f[j])), None,
                                  Fu_f[j].to(LINEAR_ALGEBRA_DTYPE)]
+                    if keep_jacobians and W is None:
+                        last_J[b] = (kept_J[b][0], float(st.rho[b]), s.cost_scale)
             Fu = torch.stack([kept_J[b][2] for b in idx])
             Js = [kept_J[b][0] for b in idx]
             always = (lsq.always_active(Fu.shape[1]) if active_set
@@ -1230,7 +1279,10 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         log.append(entry)
         if progress is not None:
             progress(entry)
-    return _result(problem, x, st, iters, evals, t_start, log)
+    res = _result(problem, x, st, iters, evals, t_start, log)
+    if keep_jacobians:
+        res.jacobians = last_J
+    return res
 
 
 __all__ = ["cost_tangent_steps", "damping_scale", "gain_damping_update", "row_weights",

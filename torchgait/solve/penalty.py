@@ -139,7 +139,10 @@ class SolverSettings:
         cycle is kept when it ends within every tolerance at a lower cost. A variant stops
         when a kept cycle lowers its cost by less than descent_rtol (relative) or three
         cycles in a row are not kept (each one quarters its step; a kept one doubles it, up
-        to the full step). 0: no
+        to the full step). A cycle after a kept one forms its step from the Jacobian of
+        the feasibility solve that reached the motion (its last iterate's, a chord; with
+        the LM inner solver), not from a new one; a cycle after a miss takes the missed
+        step again, shorter (the motion has not moved, so the step is the same). 0: no
         descent phase (the motion is the full phase's: feasible, not optimal). The
         feasibility solve keeps the cost in its merit, divided by descent_restore_cost_scale
         (1000 times lighter than in the full phase by default), so that among the nearby
@@ -270,6 +273,10 @@ class SolveResult:
     outer: (B,) long. rho: (B,) final weights. violation: {family: (B,)} max violation in the
     family's unit at the samples. cost: (B,) weighted cost. wall_time: s for the whole batch.
     log: one dict per iteration (worst normalised violation, running count, ...).
+    jacobians: None, or (the LM solver with keep_jacobians) per variant None or
+    (J, rho, cost_scale): its last Jacobian, a sparse COO (M, n) in the LM factor's column
+    order (`gauss_newton._LSQ.ordered`), with the weight rho and the cost_scale its rows
+    were formed with, for the descent's next tangent step (`cost_tangent_steps`).
     """
 
     x: torch.Tensor
@@ -282,6 +289,7 @@ class SolveResult:
     cost: torch.Tensor
     wall_time: float
     log: list = field(default_factory=list)
+    jacobians: list | None = None
 
 
 class _Merit:
