@@ -21,7 +21,8 @@ dataclass field below. Sections and what they hold:
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
                     lm_damping_update (gain | fixed), lm_damping_run (>= 1),
                     lm_row_scale (>= 0, 0 off), lm_geodesic (>= 0, 0 off),
-                    lm_reuse (0 <= . < 1, 0 off), phases,
+                    lm_reuse (0 <= . < 1, 0 off), lm_warm_set (true | false),
+                    phases,
                     descent_* (the descent phase; descent_cycles 0 turns it off;
                     descent_target, a cost at which it stops, 0 off), penalty
                     schedule, cost_scale, budgets, warm_start, continuation (a
@@ -251,6 +252,7 @@ class SolverSection:
     lm_row_scale: float = 0.0
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
+    lm_warm_set: bool = False
     kinematic_phase: bool = False
     feasibility_phase: bool = True
     homotopy: tuple = ()
@@ -610,6 +612,7 @@ _SCHEMA: dict[str, Any] = {
         "lm_row_scale": _num(ge=0),
         "lm_geodesic": _num(ge=0),
         "lm_reuse": _num(ge=0, lt=1),
+        "lm_warm_set": _bool,
         "kinematic_phase": _bool,
         "feasibility_phase": _bool,
         "homotopy": _inertia_scales,

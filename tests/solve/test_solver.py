@@ -90,7 +90,8 @@ KIN = ProblemSettings(segments_per_stage=6, samples_per_segment=1,
                                 "joint_limits", "fca", "static_velocity", "static_acceleration"))
 
 
-@pytest.mark.parametrize("inner", ["lm", "lm_marquardt", "lm_geodesic", "lm_fixed", "lbfgs"])
+@pytest.mark.parametrize("inner", ["lm", "lm_marquardt", "lm_geodesic", "lm_fixed", "lm_warm_set",
+                                   "lbfgs"])
 def test_violation_falls_by_orders_of_magnitude(skel, inner):
     # the kinematic families of a one-step walk (the solver's first phase)
     P = small_problem(skel, settings=KIN)
@@ -103,7 +104,8 @@ def test_violation_falls_by_orders_of_magnitude(skel, inner):
         update = "fixed" if inner == "lm_fixed" else "gain"
         res = solve_batch_lm(P, x0, SolverSettings(max_evals=80, max_inner=10,
                                                    lm_geodesic=geo, lm_damping=damping,
-                                                   lm_damping_update=update))
+                                                   lm_damping_update=update,
+                                                   lm_warm_set=inner == "lm_warm_set"))
     else:
         res = solve_batch(P, x0, SolverSettings(max_evals=400, max_inner=60))
     v1, _, _ = m.violation_at(res.x, torch.ones(1, dtype=torch.bool))
@@ -657,6 +659,32 @@ def test_active_set_sweeps_descend_the_model_monotonically():
         nt = -torch.linalg.solve(A.T @ A + torch.diag(damp), A.T @ F[active])
         worse_newton += _model(J, F, always, damp, nt)[0] > _model(J, F, always, damp, one)[0]
     assert worse_newton > 0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_active_set_step_from_a_guessed_set_reaches_the_same_minimum(seed):
+    """`active_set_step`'s start (SolverSettings.lm_warm_set): from the minimiser's own
+    active set the first sweep is the minimiser (one linear solve); from a wrong guess
+    (every inequality row in, or a random set) the sweeps still reach the model's minimum.
+    sets gets the returned step's active set, always | (F + J dx > 0)."""
+    J, Js, F, always, damp = _random_lsq(seed, n_always=10, damping=1e-2)
+    JtJ, gr = _LSQ.masked_normal(Js, always | (F > 0), F)
+    sets: list = []
+    cold = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=50, sets=sets)
+    final = always | (F + J @ cold > 0)
+    assert len(sets) == 1 and torch.equal(sets[0], final)
+    tol = 1e-9 * max(1.0, float(cold.abs().max()))
+    hinge = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=1)
+    assert (hinge - cold).abs().max() > 1e-6         # the set at 0 is not the minimiser's
+    two = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=2, start=final)
+    torch.testing.assert_close(two, cold, rtol=0, atol=tol)
+    g = torch.Generator().manual_seed(50 + seed)
+    for guess in (torch.ones_like(always), always | (torch.rand(F.shape, generator=g) < 0.5)):
+        dx = _LSQ.active_set_step(Js, F, always, JtJ, gr, damp, max_sweeps=50, start=guess)
+        val, grad = _model(J, F, always, damp, dx)
+        assert grad.abs().max() < 1e-9, seed
+        torch.testing.assert_close(dx, cold, rtol=0,
+                                   atol=1e-7 * max(1.0, float(cold.abs().max())))
 
 
 def test_line_min_finds_the_minimum_along_the_line():

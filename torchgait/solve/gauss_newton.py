@@ -678,7 +678,7 @@ class _LSQ:
 
     @staticmethod
     def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256,
-                        Jcsr=None, order=None, factor=None):
+                        Jcsr=None, order=None, factor=None, start=None, sets: list | None = None):
         """The minimiser of the damped piecewise-quadratic model
             m(dx) = 0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx,
         A(dx) = always-active rows and the inequality rows with F + J dx > 0, by semismooth
@@ -719,6 +719,14 @@ class _LSQ:
         damp: (n,). max_sweeps 1: the plain Gauss-Newton step of the rows active at 0.
         factor: f(JtJ, damp) -> (L, info), the factorisation (`_LSQ.factor`; None:
         `damped_cholesky`). Returns dx (n,); zeros when the matrix is not positive definite.
+
+        start: None, or (M,) bool, a guess of the minimiser's active set (the set where the
+        last step of the same variant ended, `solve_batch_lm`): the first sweep takes the
+        Newton point of that set instead of the set active at 0 (the rows where they differ
+        by the identity above, in one solve with L), and falls back to the set at 0 where
+        that point does not descend m. The sweeps then go on as from any other point, to
+        the same minimiser; from a good guess in fewer sweeps. sets: None, or a list that
+        gets the active set A(dx) of the returned step appended.
         """
         factor = damped_cholesky if factor is None else factor
         if Jcsr is None:
@@ -730,21 +738,48 @@ class _LSQ:
         y0 = _cho_solve(g[:, None], L)[:, 0]                # A0^-1 g
         step = -y0
         if max_sweeps <= 1:
+            if sets is not None:
+                sets.append(always | (F + (Jcsr @ step[:, None])[:, 0] > 0))
             return step
         M, n = Js.shape
         pos = torch.full((M,), -1, dtype=torch.long, device=F.device)  # row -> column of Zc
         Uc, Zc = F.new_zeros(0, n), F.new_zeros(n, 0)       # rows of J met, A0^-1 Uc^T
         dx, r, piece = torch.zeros_like(g), F, base         # piece: the set step solves
+        guessed = False
+        if start is not None and start.shape == base.shape and not bool((start == base).all()):
+            rows = (start != base).nonzero().flatten()
+            if rows.numel() <= low_rank:
+                U = _csr_rows(Jcsr, rows)
+                Z = _cho_solve(U.t(), L)
+                sign = start[rows].to(F.dtype) * 2 - 1
+                y = y0 + Z @ (sign * F[rows])
+                w, info = torch.linalg.solve_ex(torch.diag(sign) + U @ Z, U @ y)
+                newton = -(y - Z @ w)
+                if int(info) == 0 and bool(torch.isfinite(newton).all()):
+                    pos[rows] = torch.arange(rows.numel(), device=F.device)
+                    Uc, Zc, step, piece, guessed = U, Z, newton, start, True
+
+        def done(dx, r):
+            if sets is not None:
+                sets.append(always | (r > 0))
+            return dx
+
         for sweep in range(max_sweeps):
             p = step - dx
             Jp = (Jcsr @ p[:, None])[:, 0]
             t = _line_min(r, Jp, dx, p, damp, always)
+            if t <= 0.0 and guessed and sweep == 0:
+                # the guessed set's Newton point does not descend m: the set at 0's does
+                step, piece = -y0, base
+                p = step
+                Jp = (Jcsr @ p[:, None])[:, 0]
+                t = _line_min(r, Jp, dx, p, damp, always)
             if t <= 0.0:
-                return dx                   # no descent left (rounding)
+                return done(dx, r)          # no descent left (rounding)
             dx, r = dx + t * p, r + t * Jp
             act = always | (r > 0)
             if t == 1.0 and bool((act == piece).all()):
-                return dx                   # a Newton point on its own active set: m's minimum
+                return done(dx, r)          # a Newton point on its own active set: m's minimum
             if sweep == max_sweeps - 1:
                 break
             piece = act
@@ -773,12 +808,12 @@ class _LSQ:
             JtJ, g, base = JtJ + dJtJ, g + dg, piece
             L, info = factor(JtJ, damp)
             if info != 0:
-                return dx
+                return done(dx, r)
             y0 = _cho_solve(g[:, None], L)[:, 0]
             step = -y0
             pos.fill_(-1)
             Uc, Zc = F.new_zeros(0, n), F.new_zeros(n, 0)
-        return dx
+        return done(dx, r)
 
 
 def _joined(primal: list):
@@ -1119,6 +1154,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     # there, 7 of a Jacobian's 50 ms on the level walk); None where there is none yet
     at_x: list = [None] * B
     last_J: list = [None] * B       # keep_jacobians: (J, rho, cost_scale) per variant
+    # s.lm_warm_set: per variant, the active set where its last active-set step ended
+    last_set: list = [None] * B
     while bool(running.any()):
         idx = tuple(int(i) for i in running.nonzero().flatten())
         ii = torch.tensor(idx, device=x0.device)
@@ -1184,11 +1221,18 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             if not bool(todo.any()):
                 break
             # one sweep of the active-set iteration is the plain Gauss-Newton step
-            steps = [lsq.active_set_step(Js[b], Fu[b], always, JtJ[b], g[b, :, 0], m[b] * D[b],
-                                         sweeps, Jcsr=Jcsr[b], order=lsq.lm_order,
-                                         factor=lsq.factor)
-                     if bool(todo[b])
-                     else torch.zeros_like(g[b, :, 0]) for b in range(len(idx))]
+            steps = []
+            for b in range(len(idx)):
+                if not bool(todo[b]):
+                    steps.append(torch.zeros_like(g[b, :, 0]))
+                    continue
+                sets = [] if active_set and s.lm_warm_set else None
+                steps.append(lsq.active_set_step(
+                    Js[b], Fu[b], always, JtJ[b], g[b, :, 0], m[b] * D[b], sweeps,
+                    Jcsr=Jcsr[b], order=lsq.lm_order, factor=lsq.factor,
+                    start=last_set[idx[b]] if sets is not None else None, sets=sets))
+                if sets:
+                    last_set[idx[b]] = sets[-1]
             dx = torch.stack(steps)
             if s.lm_geodesic > 0:
                 dx = _geodesic(lsq, sub, x[ii], dx, Fu, Js, always, JtJ, m[:, None] * D,

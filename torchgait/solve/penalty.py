@@ -130,6 +130,15 @@ class SolverSettings:
         at its present damping; a chord step that does not lower the sum of squares, or an
         update of the multipliers or the weight, brings a new Jacobian. 0 (off) forms one
         at every iteration; must be < 1.
+    lm_warm_set: each active-set step (lm_step "active_set") starts its sweeps from the
+        Newton point of the active set where the variant's previous step in the same solve
+        ended (a retry at a larger damping, or the next iteration), instead of from the set
+        active at its iterate; the same minimiser of the same model, in fewer sweeps, and
+        within the sweeps' budget (active_set_sweeps) closer to it
+        (`gauss_newton._LSQ.active_set_step`'s start). Off by default: at B = 64 along
+        chains of slopes it took 1706 variant-iterations against 1788 and 0.90 of the
+        time, but at costs 1.7 times higher in geometric mean (lower on 29 of the 64), and
+        the paper's walks came out no faster (docs/benchmark_notes.md).
     descent_cycles: the descent phase (api.solve_phases), after the other phases, for the
         variants that are `converged` (not for those that the polish or the feasibility
         phase's motion labels `max_iter`): at most this many cycles of one step along the
@@ -205,6 +214,7 @@ class SolverSettings:
     lm_row_scale: float = 0.0
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
+    lm_warm_set: bool = False
     descent_cycles: int = 8
     descent_rtol: float = 0.01
     descent_rho: float = 10.0
