@@ -1126,6 +1126,9 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     x = x0.detach().clone()
     viol, r0, _ = merit.violation_at(x, all_rows)
     st = _State.start(viol, r0.shape[1], s)
+    # (B, R) each variant's normalised residuals at its iterate (from its accepted trials),
+    # for the outer updates, which then need no evaluation of their own
+    r_cur = r0.clone()
     # the constraint rows' weights (s.lm_row_scale, `row_weights`) in a solve without a
     # cost: each variant's from its first Jacobian (W_set), then fixed for the solve
     weighted = s.lm_row_scale > 0 and not problem.has_cost()
@@ -1295,6 +1298,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         run[ii] = u
         x[ii] = x_new
         vcur[ii] = torch.where(accepted, merit.normalized_violation(r_new), vcur[ii])
+        r_cur[ii] = torch.where(accepted[:, None], r_new, r_cur[ii])
         iters[ii] += 1
         inner[ii] += 1
         rel = (f0 - f_new) / f0.clamp(min=1e-300)
@@ -1312,7 +1316,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             done |= merit.feasible_without_cost(x, mask, r_new[check])
         budget = running & ((iters >= s.max_iter) | (evals >= s.max_evals))
         if bool((done | budget).any()):
-            changed = st.update(merit, x, done | budget, done, budget, s)
+            stop = done | budget
+            changed = st.update(merit, x, stop, done, budget, s, r=r_cur[stop])
             inner[changed] = 0
             reuse[changed] = False      # the multipliers or the weight changed F and J
             for b in idx:

@@ -458,15 +458,21 @@ class _State:
                                                               device=viol.device))
 
     def update(self, merit: _Merit, x: torch.Tensor, mask: torch.Tensor, inner_done: torch.Tensor,
-               out_of_budget: torch.Tensor, s: SolverSettings) -> torch.Tensor:
+               out_of_budget: torch.Tensor, s: SolverSettings,
+               r: torch.Tensor | None = None) -> torch.Tensor:
         """Outer step for the variants in mask (B,): stop, or update lambda / rho.
 
         A variant converges when every family meets its tolerance at the end of an inner
         solve; otherwise the multipliers move (augmented Lagrangian) and rho grows unless the
         violation fell below feas_reduction of the last one. Returns the (B,) mask of variants
-        that go on with a changed objective.
+        that go on with a changed objective. r: (M, R) the normalised residuals at x of
+        mask's M variants (in index order) where the caller has them (the LM solver's
+        accepted trials); else they are evaluated.
         """
-        v, r, ii = merit.violation_at(x, mask)
+        if r is None:
+            v, r, ii = merit.violation_at(x, mask)
+        else:
+            v, ii = merit.normalized_violation(r), mask.nonzero().flatten()
         changed = torch.zeros_like(mask)
         for j, b in enumerate(ii.tolist()):
             vb = float(v[j])
