@@ -1034,3 +1034,37 @@ def test_sparse_jacobian_in_chunks_equals_each_variant_alone(skel, monkeypatch):
     F6, Js6 = lsq.sparse_jacobian(P, x, lam, rho)
     assert torch.equal(F6, F)
     assert all(torch.equal(a.values(), b.values()) for a, b in zip(Js6, Js, strict=True))
+
+
+def test_outer_update_from_given_residuals_equals_the_evaluated_one(skel):
+    """_State.update with the residuals at x given (the LM solver's accepted trials) makes
+    the same decisions, multipliers and weights as when it evaluates them itself: for a
+    variant outside tolerance (its multipliers move), one not in the mask and one out of
+    budget."""
+    import copy
+
+    from torchgait.solve.penalty import _State
+
+    P = small_problem(skel, slopes=(0.0, 0.1, 0.15))
+    x = initial_guess(P)
+    s = SolverSettings()
+    m = _Merit(P, s)
+    every = torch.ones(3, dtype=torch.bool)
+    v, r, _ = m.violation_at(x, every)
+    st = _State.start(v, r.shape[1], s)
+    st.rho = torch.tensor([10.0, 10.0, 10.0], dtype=x.dtype)
+    mask = torch.tensor([True, False, True])
+    done = torch.tensor([True, False, True])
+    budget = torch.tensor([False, False, True])
+    a, b = copy.deepcopy(st), copy.deepcopy(st)
+    ca = a.update(m, x, mask, done, budget, s)
+    cb = b.update(m, x, mask, done, budget, s, r=r[mask])
+    assert torch.equal(ca, cb)
+    assert a.status == b.status
+    for f in ("lam", "rho", "viol", "v_prev", "outer"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    # the guess is outside tolerance: variant 0's multipliers move, variant 2 is out of
+    # budget, variant 1 is not touched
+    assert float(v[0]) > 1 and a.status == ["running", "running", "max_iter"]
+    assert int(a.outer[0]) == 1 and int(a.outer[1]) == 0
+    assert not torch.equal(a.lam[0], st.lam[0]) and torch.equal(a.lam[1], st.lam[1])
