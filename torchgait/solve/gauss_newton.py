@@ -1124,7 +1124,10 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     merit = lsq.merit
     all_rows = torch.ones(B, dtype=torch.bool, device=x0.device)
     x = x0.detach().clone()
-    viol, r0, _ = merit.violation_at(x, all_rows)
+    with torch.no_grad():
+        ev0 = problem.evaluate(x)
+        r0 = merit.residuals(ev0)
+    viol = merit.normalized_violation(r0)
     st = _State.start(viol, r0.shape[1], s)
     # (B, R) each variant's normalised residuals at its iterate (from its accepted trials),
     # for the outer updates, which then need no evaluation of their own
@@ -1155,7 +1158,9 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     # per variant, the body at its iterate from the trial that reached it (BodyPieces,
     # Kinematics of one variant), for its next Jacobian (the kinematics and the dynamics
     # there, 7 of a Jacobian's 50 ms on the level walk); None where there is none yet
-    at_x: list = [None] * B
+    # (the first from the start's evaluation)
+    at_x: list = [tuple(take_variants(p, [b]) for p in (ev0.body, ev0.kin)) for b in range(B)]
+    del ev0
     last_J: list = [None] * B       # keep_jacobians: (J, rho, cost_scale) per variant
     # s.lm_warm_set: per variant, the active set where its last active-set step ended
     last_set: list = [None] * B
