@@ -1122,7 +1122,6 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     B, n = x0.shape
     lsq = _LSQ(problem, s)
     merit = lsq.merit
-    all_rows = torch.ones(B, dtype=torch.bool, device=x0.device)
     x = x0.detach().clone()
     with torch.no_grad():
         ev0 = problem.evaluate(x)
