@@ -665,6 +665,7 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
         sub = P.select(idx)
         x = res.x[idx]
         new = [j for j, b in enumerate(idx) if last_dx[b] is None]
+        formed = set(new)
         dx = torch.empty_like(x)
         if new:
             sel = new if len(new) < len(idx) else None
@@ -675,7 +676,7 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
                 dx[j] = dx_new[k]
                 last_dx[idx[j]] = dx_new[k]
         for j, b in enumerate(idx):
-            if j not in new:
+            if j not in formed:
                 dx[j] = last_dx[b]
         # a step that is not finite (a failed factorisation, say) is no step: that variant's
         # restoration starts from its feasible motion, ends there, and the cycle is a miss
@@ -690,7 +691,7 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
         for j, b in enumerate(idx):
             # a step formed here counts one iteration and one evaluation; one taken again
             # after a miss counts none
-            stepped = int(j in new)
+            stepped = int(j in formed)
             res.iterations[b] += rs.iterations[j] + stepped
             res.evaluations[b] += rs.evaluations[j] + stepped
             cycles[b] += 1

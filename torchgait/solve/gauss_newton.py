@@ -751,11 +751,8 @@ class _LSQ:
             if rows.numel() <= low_rank:
                 U = _csr_rows(Jcsr, rows)
                 Z = _cho_solve(U.t(), L)
-                sign = start[rows].to(F.dtype) * 2 - 1
-                y = y0 + Z @ (sign * F[rows])
-                w, info = torch.linalg.solve_ex(torch.diag(sign) + U @ Z, U @ y)
-                newton = -(y - Z @ w)
-                if int(info) == 0 and bool(torch.isfinite(newton).all()):
+                newton = _woodbury_newton(U, Z, start[rows], F[rows], y0)
+                if newton is not None:
                     pos[rows] = torch.arange(rows.numel(), device=F.device)
                     Uc, Zc, step, piece, guessed = U, Z, newton, start, True
 
@@ -793,13 +790,8 @@ class _LSQ:
                     Uc = torch.cat([Uc, Uf])
                     Zc = torch.cat([Zc, _cho_solve(Uf.t(), L)], 1)
                 at = pos[rows]
-                U, Z = Uc[at], Zc[:, at]                            # (r, n), A0^-1 U^T
-                sign = piece[rows].to(F.dtype) * 2 - 1              # +1 entered, -1 left
-                y = y0 + Z @ (sign * F[rows])                       # A0^-1 g_A
-                cap = torch.diag(sign) + U @ Z                      # diag(s)^-1 = diag(s)
-                w, info = torch.linalg.solve_ex(cap, U @ y)
-                newton = -(y - Z @ w)
-                if int(info) == 0 and bool(torch.isfinite(newton).all()):
+                newton = _woodbury_newton(Uc[at], Zc[:, at], piece[rows], F[rows], y0)
+                if newton is not None:
                     step = newton
                     continue
             # many rows changed (or the small system failed): a fresh factorisation
@@ -814,6 +806,23 @@ class _LSQ:
             pos.fill_(-1)
             Uc, Zc = F.new_zeros(0, n), F.new_zeros(n, 0)
         return done(dx, r)
+
+
+def _woodbury_newton(U: torch.Tensor, Z: torch.Tensor, entered: torch.Tensor,
+                     F_U: torch.Tensor, y0: torch.Tensor) -> torch.Tensor | None:
+    """The Newton point of an active set that differs from the factorised one A0 in the
+    rows U (r, n) of J, by the Sherman-Morrison-Woodbury identity (`_LSQ.active_set_step`):
+    Z (n, r) = A0^-1 U^T, entered (r,) bool (True: the row entered the set, False: it
+    left), F_U (r,) the rows' values at dx = 0, y0 (n,) = A0^-1 g. Returns dx (n,), or None
+    where the r x r system fails or the point is not finite."""
+    sign = entered.to(F_U.dtype) * 2 - 1                    # +1 entered, -1 left
+    y = y0 + Z @ (sign * F_U)                               # A0^-1 g_A
+    cap = torch.diag(sign) + U @ Z                          # diag(s)^-1 = diag(s)
+    w, info = torch.linalg.solve_ex(cap, U @ y)
+    newton = -(y - Z @ w)
+    if int(info) == 0 and bool(torch.isfinite(newton).all()):
+        return newton
+    return None
 
 
 def _joined(primal: list):
