@@ -323,7 +323,14 @@ def _fmt(v, spec=".3g"):
 
 
 def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list[dict]):
-    L = ["# torchgait benchmarks", "",
+    # BENCHMARKS.md: the hand-written summary (where the goals stand, what changed) first,
+    # then this run, then the hand-written notes (docs/benchmark_summary.md and _notes.md)
+    summary = ROOT / "docs" / "benchmark_summary.md"
+    top = out.name == "BENCHMARKS.md" and summary.exists()
+    L = ["# torchgait benchmarks", ""]
+    if top:
+        L += [summary.read_text().rstrip(), "", "## The run this file was written by", ""]
+    L += [
          f"Machine: {info['cpu']} ({info['cpu_count']} logical CPUs visible), "
          f"{info['machine']}, {info['os']}. Device: {info['device']}. "
          f"torch {info['torch']} with {info['threads']} intra-op threads"

@@ -197,6 +197,51 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase(monkeypatch):
     assert int(late.iterations[0]) > int(off.iterations[0])
 
 
+def test_descent_restore_chord_hands_each_restoration_its_steps_jacobian(monkeypatch):
+    """solver.descent_restore_chord: each descent restoration gets the Jacobian that its
+    cycle's tangent step took (None for a variant's first cycle, which forms its own; after
+    a kept cycle the last Jacobian of the restoration that reached the motion), and the
+    variant ends `converged`; off (the default) no restoration gets one."""
+    import importlib
+
+    from torchgait.api import solve_phases
+    from torchgait.model import load_skeleton
+    from torchgait.solve.penalty import SolverSettings
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    P = _small_problem(load_skeleton())
+    x0 = initial_guess(P)
+    lm = gn.solve_batch_lm
+    tangent = gn.cost_tangent_steps
+    calls, given_to_steps = [], []
+
+    def restorations(problem, x, settings, progress=None, **kw):
+        res = lm(problem, x, settings, progress, **kw)
+        if settings.feasible_stop:
+            calls.append((kw.get("jacobians"), res.jacobians))
+        return res
+
+    def steps(problem, x, settings, lsq=None, jacobians=None):
+        given_to_steps.append(jacobians)
+        return tangent(problem, x, settings, lsq, jacobians=jacobians)
+
+    monkeypatch.setattr(gn, "solve_batch_lm", restorations)
+    monkeypatch.setattr(gn, "cost_tangent_steps", steps)
+    on = solve_phases(P, x0, SolverSettings(descent_cycles=3, descent_restore_chord=True))
+    assert len(calls) >= 2 and on.status == ["converged"]
+    assert calls[0][0] == [None]                # the first cycle's step formed its own
+    # a later restoration gets the Jacobian its step took: the one kept by a restoration
+    kept = {id(J) for _, js in calls for J in (js or []) if J is not None}
+    later = [g[0] for g, _ in calls[1:]]
+    assert any(J is not None for J in later)
+    stepped = {id(J) for js in given_to_steps for J in (js or []) if J is not None}
+    for J in later:
+        assert J is None or (id(J) in kept and id(J) in stepped)
+    calls.clear()
+    solve_phases(P, x0, SolverSettings(descent_cycles=3))
+    assert calls and all(g is None for g, _ in calls)
+
+
 def test_descent_target_stops_the_descent_where_the_cost_reaches_it(monkeypatch):
     """solver.descent_target: a variant stops descending at its first kept cycle whose cost
     is at or below the target, so its motion is that cycle's (the default run's path up to

@@ -685,6 +685,8 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
         dx = dx * (s.max_step / big).clamp(max=1.0)
         a = alpha[idx][:, None].to(x.device)
         kw = {"keep_jacobians": True} if lm else {}
+        if lm and s.descent_restore_chord:
+            kw["jacobians"] = [chord[b] for b in idx]
         rs = run(sub, x + a * dx, restore, progress=_tagged(progress, f"descent {rounds}"),
                  **kw)
         c_new = rs.cost                     # the cost at rs.x (the restoration keeps it)

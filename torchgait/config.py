@@ -264,6 +264,7 @@ class SolverSection:
     descent_mu: float = 1.0e-6
     descent_restore_iter: int = 60
     descent_restore_cost_scale: float = 1.0
+    descent_restore_chord: bool = False
     descent_target: float = 0.0
     rho_init: float = 10.0
     rho_growth: float = 4.0
@@ -624,6 +625,7 @@ _SCHEMA: dict[str, Any] = {
         "descent_mu": _POSITIVE,
         "descent_restore_iter": _int(1),
         "descent_restore_cost_scale": _POSITIVE,
+        "descent_restore_chord": _bool,
         "descent_target": _num(ge=0),
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),

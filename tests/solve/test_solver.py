@@ -868,6 +868,50 @@ def test_cost_tangent_steps_take_a_restorations_jacobian_rescaled_to_their_weigh
     assert solve_batch_lm(P, x, replace(s, max_iter=1)).jacobians is None
 
 
+def test_solve_batch_lm_from_given_jacobians_takes_them_for_its_first_iteration(skel):
+    """solve_batch_lm(jacobians=): a variant given a Jacobian (SolveResult.jacobians: formed
+    at another rho and cost_scale) takes it, rescaled to the solve's weights, for its first
+    iteration, with that iteration's trials and damping, and forms none there. Given the
+    Jacobian at x0 itself, formed at rho 3 and cost_scale 1, the solve is the one without it
+    to rounding, with one evaluation less (plain Gauss-Newton steps, active_set_sweeps 1:
+    the active-set sweeps carry rounding to about 1e-5 of a step); a Jacobian given with
+    the wrong rho moves the step; a variant given None in the same batch solves as without
+    one."""
+    from dataclasses import replace
+
+    from torchgait.solve.gauss_newton import _wide, solve_batch_lm
+
+    P = small_problem(skel, slopes=(0.0, 0.15))
+    x = initial_guess(P)
+    x = x + 0.02 * torch.randn(x.shape, generator=torch.Generator().manual_seed(3),
+                               dtype=x.dtype)
+    other = _LSQ(P, replace(SolverSettings(), cost_scale=1.0))
+    _, r, _ = other.merit.violation_at(x, torch.ones(2, dtype=torch.bool))
+    rho = torch.full((2,), 3.0, dtype=x.dtype)
+    _, Js = other.sparse_jacobian(P, x, torch.zeros_like(r), rho, clamp=False)
+    given = [(other.ordered(_wide(J)), 3.0, 1.0) for J in Js]
+    for sweeps, rtol in ((1, 1e-10), (20, 1e-3)):
+        s = replace(SolverSettings(), max_iter=3, feasible_stop=True,
+                    active_set_sweeps=sweeps)
+        plain = solve_batch_lm(P, x, s)
+        size = float((plain.x - x).abs().max())
+        assert size > 1e-2
+        seeded = solve_batch_lm(P, x, s, jacobians=given)
+        assert seeded.iterations.tolist() == plain.iterations.tolist()
+        assert (seeded.evaluations + 1).tolist() == plain.evaluations.tolist()
+        torch.testing.assert_close(seeded.x, plain.x, rtol=0, atol=rtol * size)
+    s = replace(SolverSettings(), max_iter=1, feasible_stop=True, active_set_sweeps=1)
+    plain = solve_batch_lm(P, x, s)
+    size = float((plain.x - x).abs().max())
+    wrong = solve_batch_lm(P, x, s, jacobians=[(J, 300.0, 1.0) for J, _, _ in given])
+    assert float((wrong.x - plain.x).abs().max()) > 1e-2 * size
+    mixed = solve_batch_lm(P, x, s, jacobians=[None, given[1]])
+    assert torch.equal(mixed.x[0], plain.x[0])
+    assert mixed.evaluations.tolist() == [int(plain.evaluations[0]),
+                                          int(plain.evaluations[1]) - 1]
+    torch.testing.assert_close(mixed.x[1], plain.x[1], rtol=0, atol=1e-10 * size)
+
+
 def test_descent_settings_are_validated():
     with pytest.raises(ValueError, match="descent_cycles = -1: must be an integer >= 0"):
         SolverSettings(descent_cycles=-1)

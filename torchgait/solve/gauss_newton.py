@@ -1116,7 +1116,8 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
 
 
 def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = None,
-                   progress=None, keep_jacobians: bool = False) -> SolveResult:
+                   progress=None, keep_jacobians: bool = False,
+                   jacobians: list | None = None) -> SolveResult:
     """AL / penalty continuation with a batched Levenberg-Marquardt inner solver.
 
     Same statuses and result as `solve_batch`; `max_inner` counts LM iterations per
@@ -1124,7 +1125,13 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     as one evaluation). keep_jacobians: the result's `jacobians` holds each variant's last
     Jacobian (None for a variant that formed none, or whose rows were weighted,
     SolverSettings.lm_row_scale), which the descent's next tangent step takes
-    (`cost_tangent_steps`).
+    (`cost_tangent_steps`). jacobians: None, or per variant None or (J, rho, cost_scale)
+    as in SolveResult.jacobians, a Jacobian formed near x0 at another weight: that
+    variant's first iteration is a chord step with it (its cost rows rescaled by
+    sqrt(cost_scale / settings.cost_scale), its constraint rows by sqrt(rho0 / rho), the
+    rows at x0 from the start's evaluation), one trial at its damping, and forms no
+    Jacobian (SolverSettings.descent_restore_chord); ignored in a solve whose rows are
+    weighted.
     """
     s = settings or SolverSettings()
     t_start = time.perf_counter()
@@ -1168,8 +1175,32 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     # there, 7 of a Jacobian's 50 ms on the level walk); None where there is none yet
     # (the first from the start's evaluation)
     at_x: list = [tuple(take_variants(p, [b]) for p in (ev0.body, ev0.kin)) for b in range(B)]
-    del ev0
     last_J: list = [None] * B       # keep_jacobians: (J, rho, cost_scale) per variant
+    # a given Jacobian (formed at a nearby point): each such variant's first iteration takes
+    # it, rescaled to this solve's row weights, at the rows of x0, for the Jacobian at x0
+    # (its trials and damping as with a Jacobian formed there)
+    given = torch.zeros(B, dtype=torch.bool, device=x0.device)
+    seeded = [b for b in range(B) if jacobians is not None and jacobians[b] is not None]
+    if seeded and W is None:
+        with torch.no_grad():
+            Fu0 = lsq.residual_of(problem, ev0, lam_eff(), st.rho,
+                                  clamp=not active_set).to(LINEAR_ALGEBRA_DTYPE)
+            lsq.layout(problem, x, lam_eff(), st.rho)
+        nc = Fu0.shape[1] - merit.tol.shape[0]
+        for b in seeded:
+            J, rho_J, cs_J = jacobians[b]
+            scale = torch.cat([
+                torch.full((nc,), math.sqrt(cs_J / s.cost_scale), dtype=J.dtype,
+                           device=J.device),
+                torch.full((Fu0.shape[1] - nc,), math.sqrt(float(st.rho[b]) / rho_J),
+                           dtype=J.dtype, device=J.device)])
+            Jb = torch.sparse_coo_tensor(J.indices(), J.values() * scale[J.indices()[0]],
+                                         J.shape, check_invariants=False, is_coalesced=True)
+            kept_J[b] = [Jb, None, Fu0[b]]
+            given[b] = True
+            if keep_jacobians:
+                last_J[b] = (Jb, float(st.rho[b]), s.cost_scale)
+    del ev0
     # s.lm_warm_set: per variant, the active set where its last active-set step ended
     last_set: list = [None] * B
     while bool(running.any()):
@@ -1177,12 +1208,14 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         ii = torch.tensor(idx, device=x0.device)
         sub = merit.sub(idx)
         chord = reuse[ii].clone()       # (len(idx),) this iteration reuses the Jacobian
+        skip = chord | given[ii]        # and these form none (a chord or a given one)
+        given[ii] = False
         with torch.no_grad():
             # the active-set model linearises every inequality (unclamped rows), the plain
             # one only the rows violated now (clamped rows, all of them in the model); the
             # normal equations per variant, not as one batched matmul: BLAS picks kernels by
             # batch size, and a variant's step must not depend on which others are running
-            fresh = tuple(b for b, c in zip(idx, chord.tolist(), strict=True) if not c)
+            fresh = tuple(b for b, c in zip(idx, skip.tolist(), strict=True) if not c)
             if fresh:
                 fi = torch.tensor(fresh, device=x0.device)
                 Fu_f, Js_f = lsq.sparse_jacobian(merit.sub(fresh), x[fi], lam_eff()[fi],
@@ -1215,7 +1248,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             # the per-variant matrices go once stacked (64 of n x n are 841 MB); the stack
             # stays, since damping_scale's means over its strided diagonals round as they do
             del normal
-        evals[ii] += (~chord).long()
+        evals[ii] += (~skip).long()
         # (len(idx), R) their rows' weights, once the first Jacobians have set them
         Wi = None if W is None else W[ii]
         f0 = (F * F).sum(-1)

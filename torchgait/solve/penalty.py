@@ -160,6 +160,16 @@ class SolverSettings:
         variants that the feasibility phase left short of tolerance, and for those that
         keep no descent cycle (their cost has not been seen otherwise). The restoration's
         budget is ten times larger with the L-BFGS inner solver.
+    descent_restore_chord: each feasibility solve of the descent starts with a chord step:
+        its first LM iteration takes the Jacobian that the cycle's tangent step took (the
+        last one of the feasibility solve that reached the motion, rescaled to this solve's
+        weights) instead of forming one at the stepped motion; one trial at its damping,
+        then Jacobians as usual (`solve_batch_lm`'s jacobians). A feasibility solve that
+        ends after that one iteration forms no Jacobian, and hands the same one on to the
+        next cycle. With the LM inner solver only. Off by default: at B = 64 along chains
+        of slopes it took a fifth fewer evaluations (median 35 against 45 per variant) in
+        1824 against 1788 variant-iterations, and 1.02 of the time, at costs 0.86 of the
+        default's in geometric mean (docs/benchmark_notes.md).
     descent_target: a cost at or below which a variant's descent phase stops (the cost
         `GaitProblem.weighted_cost` gives: summary.json's `cost_weighted`, which is its
         `cost`, the UTP term, under the default weights): a variant whose
@@ -221,6 +231,7 @@ class SolverSettings:
     descent_mu: float = 1e-6
     descent_restore_iter: int = 60
     descent_restore_cost_scale: float = 1.0
+    descent_restore_chord: bool = False
     descent_target: float = 0.0
     feasible_stop: bool = False
 
