@@ -57,6 +57,16 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     again = tmp_path / "AGAIN.md"
     bench.write_report(again, data["info"], data["rows"], data["peers"], data["throughput"])
     assert "| not run | n/a |" in again.read_text()
+    # a report named BENCHMARKS.md is the hand-written summary, this run, then the notes;
+    # any other name is the run alone
+    top = tmp_path / "BENCHMARKS.md"
+    bench.write_report(top, data["info"], data["rows"], data["peers"], data["throughput"])
+    full = top.read_text()
+    summary = (ROOT / "docs" / "benchmark_summary.md").read_text().splitlines()[0]
+    notes = (ROOT / "docs" / "benchmark_notes.md").read_text().splitlines()[0]
+    assert full.index(summary) < full.index("## The run this file was written by") \
+        < full.index("| sweep | float64 | 2 |") < full.index(notes)
+    assert summary not in text and notes not in text
 
 
 def test_sweep_grid_has_b_variants(bench):
