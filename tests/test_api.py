@@ -242,6 +242,48 @@ def test_descent_restore_chord_hands_each_restoration_its_steps_jacobian(monkeyp
     assert calls and all(g is None for g, _ in calls)
 
 
+def test_descent_restore_mu_is_the_restorations_first_damping(monkeypatch):
+    """solver.descent_restore_mu reaches every descent restoration as its lm_mu_init (the
+    other LM solves keep theirs), and a restoration starting more damped takes a shorter
+    first step: from the same stepped motion, one LM iteration at mu 1e3 moves x by far
+    less than at 1e-3."""
+    import importlib
+    from dataclasses import replace
+
+    from torchgait.api import solve_phases
+    from torchgait.model import load_skeleton
+    from torchgait.solve.penalty import SolverSettings
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    P = _small_problem(load_skeleton())
+    x0 = initial_guess(P)
+    lm = gn.solve_batch_lm
+    seen, starts = [], []
+
+    def spy(problem, x, settings, progress=None, **kw):
+        seen.append((settings.feasible_stop, settings.lm_mu_init))
+        if settings.feasible_stop:
+            starts.append((problem, x.clone(), settings))
+        return lm(problem, x, settings, progress, **kw)
+
+    monkeypatch.setattr(gn, "solve_batch_lm", spy)
+    res = solve_phases(P, x0, SolverSettings(descent_cycles=2, descent_restore_mu=0.5,
+                                             lm_mu_init=2e-3))
+    assert res.status == ["converged"] and starts
+    assert {mu for stop, mu in seen if stop} == {0.5}
+    assert {mu for stop, mu in seen if not stop} == {2e-3}
+    problem, x, s = starts[0]
+    moved = []
+    for mu in (1e-3, 1e3):
+        one = lm(problem, x, replace(s, lm_mu_init=mu, max_iter=1))
+        moved.append(float((one.x - x).abs().max()))
+    assert moved[1] < 0.1 * moved[0], moved
+    with pytest.raises(ValueError, match="descent_restore_mu = 0.0: must be > 0"):
+        SolverSettings(descent_restore_mu=0.0)
+    with pytest.raises(ValueError, match="lm_mu_init = -1.0: must be > 0"):
+        SolverSettings(lm_mu_init=-1.0)
+
+
 def test_descent_target_stops_the_descent_where_the_cost_reaches_it(monkeypatch):
     """solver.descent_target: a variant stops descending at its first kept cycle whose cost
     is at or below the target, so its motion is that cycle's (the default run's path up to

@@ -650,7 +650,8 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
     k = 1 if s.inner == "lm" else 10        # L-BFGS needs about 10x the LM's iterations
     restore = replace(s, max_iter=k * s.descent_restore_iter,
                       max_evals=3 * k * s.descent_restore_iter,
-                      cost_scale=s.descent_restore_cost_scale, feasible_stop=True)
+                      cost_scale=s.descent_restore_cost_scale, feasible_stop=True,
+                      lm_mu_init=s.descent_restore_mu)
     changed = False
     rounds = 0
     lm = s.inner == "lm"

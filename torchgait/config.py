@@ -22,6 +22,7 @@ dataclass field below. Sections and what they hold:
                     lm_damping_update (gain | fixed), lm_damping_run (>= 1),
                     lm_row_scale (>= 0, 0 off), lm_geodesic (>= 0, 0 off),
                     lm_reuse (0 <= . < 1, 0 off), lm_warm_set (true | false),
+                    lm_mu_init (> 0, the LM's first damping),
                     phases,
                     descent_* (the descent phase; descent_cycles 0 turns it off;
                     descent_target, a cost at which it stops, 0 off), penalty
@@ -253,6 +254,7 @@ class SolverSection:
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
     lm_warm_set: bool = False
+    lm_mu_init: float = 1.0e-3
     kinematic_phase: bool = False
     feasibility_phase: bool = True
     homotopy: tuple = ()
@@ -265,6 +267,7 @@ class SolverSection:
     descent_restore_iter: int = 60
     descent_restore_cost_scale: float = 1.0
     descent_restore_chord: bool = False
+    descent_restore_mu: float = 1.0e-3
     descent_target: float = 0.0
     rho_init: float = 10.0
     rho_growth: float = 4.0
@@ -614,6 +617,7 @@ _SCHEMA: dict[str, Any] = {
         "lm_geodesic": _num(ge=0),
         "lm_reuse": _num(ge=0, lt=1),
         "lm_warm_set": _bool,
+        "lm_mu_init": _POSITIVE,
         "kinematic_phase": _bool,
         "feasibility_phase": _bool,
         "homotopy": _inertia_scales,
@@ -626,6 +630,7 @@ _SCHEMA: dict[str, Any] = {
         "descent_restore_iter": _int(1),
         "descent_restore_cost_scale": _POSITIVE,
         "descent_restore_chord": _bool,
+        "descent_restore_mu": _POSITIVE,
         "descent_target": _num(ge=0),
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),

@@ -1154,7 +1154,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     W_set = torch.zeros(B, dtype=torch.bool, device=x0.device)
     vcur = viol.clone()     # (B,) worst violation / tolerance at each variant's iterate
     running = st.running
-    mu = torch.full((B,), 1e-3, dtype=LINEAR_ALGEBRA_DTYPE, device=x0.device)
+    mu = torch.full((B,), s.lm_mu_init, dtype=LINEAR_ALGEBRA_DTYPE, device=x0.device)
     nu = torch.full_like(mu, 2.0)   # "gain" damping update: the growth after a rejection
     run = torch.ones_like(mu)       # and the extra divisor of the next good step
     gain = s.lm_damping_update == "gain"

@@ -139,6 +139,8 @@ class SolverSettings:
         chains of slopes it took 1706 variant-iterations against 1788 and 0.90 of the
         time, but at costs 1.7 times higher in geometric mean (lower on 29 of the 64), and
         the paper's walks came out no faster (docs/benchmark_notes.md).
+    lm_mu_init: the LM damping mu that each solve starts from, per variant (its damping
+        is mu D, `gauss_newton.damping_scale`); the damping updates take it from there.
     descent_cycles: the descent phase (api.solve_phases), after the other phases, for the
         variants that are `converged` (not for those that the polish or the feasibility
         phase's motion labels `max_iter`): at most this many cycles of one step along the
@@ -170,6 +172,13 @@ class SolverSettings:
         of slopes it took a fifth fewer evaluations (median 35 against 45 per variant) in
         1824 against 1788 variant-iterations, and 1.02 of the time, at costs 0.86 of the
         default's in geometric mean (docs/benchmark_notes.md).
+    descent_restore_mu: the LM damping mu that each feasibility solve of the descent starts
+        from (its lm_mu_init; 1e-3, the default, is every LM solve's). A more damped first
+        step stays nearer the tangent step's motion and keeps more of its gain: at B = 64
+        along chains of slopes 0.1 gave costs 6.6 times lower in geometric mean (median
+        1.2e-8 against 1.0e-7, lower on 46 of the 64) in 2799 against 1788
+        variant-iterations and 1.34 of the time (docs/benchmark_notes.md). For lower
+        costs at more time; `descent_cycles: 4` makes the opposite trade.
     descent_target: a cost at or below which a variant's descent phase stops (the cost
         `GaitProblem.weighted_cost` gives: summary.json's `cost_weighted`, which is its
         `cost`, the UTP term, under the default weights): a variant whose
@@ -225,6 +234,7 @@ class SolverSettings:
     lm_geodesic: float = 0.0
     lm_reuse: float = 0.0
     lm_warm_set: bool = False
+    lm_mu_init: float = 1e-3
     descent_cycles: int = 8
     descent_rtol: float = 0.01
     descent_rho: float = 10.0
@@ -232,6 +242,7 @@ class SolverSettings:
     descent_restore_iter: int = 60
     descent_restore_cost_scale: float = 1.0
     descent_restore_chord: bool = False
+    descent_restore_mu: float = 1e-3
     descent_target: float = 0.0
     feasible_stop: bool = False
 
@@ -262,7 +273,8 @@ class SolverSettings:
                              " (0: no descent phase)")
         if not self.descent_restore_iter >= 1:
             raise ValueError(f"descent_restore_iter = {self.descent_restore_iter!r}: must be >= 1")
-        for k in ("descent_rtol", "descent_rho", "descent_mu", "descent_restore_cost_scale"):
+        for k in ("descent_rtol", "descent_rho", "descent_mu", "descent_restore_cost_scale",
+                  "descent_restore_mu", "lm_mu_init"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"{k} = {getattr(self, k)!r}: must be > 0")
         if not (math.isfinite(self.descent_target) and self.descent_target >= 0):
