@@ -142,7 +142,10 @@ def test_descent_phase_lowers_the_cost_within_every_tolerance_and_batched_equals
     assert (on.cost < 0.2 * off.cost).all(), (on.cost, off.cost)
     for k, v in on.violation.items():
         assert float(v.max()) <= P.settings.tol(k), k
-    assert (on.iterations > off.iterations).all()
+    # the cycles' iterations are counted: more than the feasibility phase's alone (a
+    # target above every cost stops the descent before its first cycle)
+    feas = solve_phases(P, x0, replace(s, descent_target=1e9))
+    assert (on.iterations > feas.iterations).all(), (on.iterations, feas.iterations)
     alone = solve_phases(P.select([1]), x0[1:], s)     # the incline alone
     assert torch.equal(alone.x[0], on.x[1]) and alone.status[0] == on.status[1]
     assert int(alone.iterations[0]) == int(on.iterations[1])
@@ -282,6 +285,43 @@ def test_descent_restore_mu_is_the_restorations_first_damping(monkeypatch):
         SolverSettings(descent_restore_mu=0.0)
     with pytest.raises(ValueError, match="lm_mu_init = -1.0: must be > 0"):
         SolverSettings(lm_mu_init=-1.0)
+
+
+def test_descent_restore_cap_caps_each_restoration_at_the_cost_to_beat(monkeypatch):
+    """solver.descent_restore_cap: each descent restoration gets cost_cap = the cap times
+    the variant's cost before the cycle (the first: the feasible motion's cost, where the
+    first tangent step starts); 0 passes none."""
+    import importlib
+
+    from torchgait.api import solve_phases
+    from torchgait.model import load_skeleton
+    from torchgait.solve.penalty import SolverSettings
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    P = _small_problem(load_skeleton())
+    x0 = initial_guess(P)
+    lm = gn.solve_batch_lm
+    tangent = gn.cost_tangent_steps
+    caps, starts = [], []
+
+    def restorations(problem, x, settings, progress=None, **kw):
+        if settings.feasible_stop:
+            caps.append(kw.get("cost_cap"))
+        return lm(problem, x, settings, progress, **kw)
+
+    def steps(problem, x, settings, lsq=None, jacobians=None):
+        with torch.no_grad():
+            starts.append(problem.weighted_cost(problem.evaluate(x)))
+        return tangent(problem, x, settings, lsq, jacobians=jacobians)
+
+    monkeypatch.setattr(gn, "solve_batch_lm", restorations)
+    monkeypatch.setattr(gn, "cost_tangent_steps", steps)
+    res = solve_phases(P, x0, SolverSettings(descent_cycles=3, descent_restore_cap=1.5))
+    assert res.status == ["converged"] and caps and starts
+    torch.testing.assert_close(caps[0], 1.5 * starts[0], rtol=1e-12, atol=0)
+    caps.clear()
+    solve_phases(P, x0, SolverSettings(descent_cycles=3, descent_restore_cap=0.0))
+    assert caps and all(c is None for c in caps)
 
 
 def test_descent_target_stops_the_descent_where_the_cost_reaches_it(monkeypatch):

@@ -688,6 +688,10 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
         kw = {"keep_jacobians": True} if lm else {}
         if lm and s.descent_restore_chord:
             kw["jacobians"] = [chord[b] for b in idx]
+        if lm and s.descent_restore_cap > 0:
+            # a restoration that climbs above the cost it must beat (times the cap) before
+            # it is feasible ends there: the cycle is a miss, as it would most likely be
+            kw["cost_cap"] = cost[idx].to(x.device) * s.descent_restore_cap
         rs = run(sub, x + a * dx, restore, progress=_tagged(progress, f"descent {rounds}"),
                  **kw)
         c_new = rs.cost                     # the cost at rs.x (the restoration keeps it)

@@ -268,6 +268,7 @@ class SolverSection:
     descent_restore_cost_scale: float = 1.0
     descent_restore_chord: bool = False
     descent_restore_mu: float = 1.0e-3
+    descent_restore_cap: float = 1.0
     descent_target: float = 0.0
     rho_init: float = 10.0
     rho_growth: float = 4.0
@@ -631,6 +632,7 @@ _SCHEMA: dict[str, Any] = {
         "descent_restore_cost_scale": _POSITIVE,
         "descent_restore_chord": _bool,
         "descent_restore_mu": _POSITIVE,
+        "descent_restore_cap": _num(ge=0),
         "descent_target": _num(ge=0),
         "rho_init": _POSITIVE,
         "rho_growth": _num(gt=1),

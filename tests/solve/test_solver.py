@@ -912,6 +912,28 @@ def test_solve_batch_lm_from_given_jacobians_takes_them_for_its_first_iteration(
     torch.testing.assert_close(mixed.x[1], plain.x[1], rtol=0, atol=1e-10 * size)
 
 
+def test_solve_batch_lm_cost_cap_stops_a_variant_that_climbs_above_it(skel):
+    """solve_batch_lm(cost_cap=): a variant whose accepted step is short of tolerance and
+    costs more than its cap stops there, `max_iter`, after one iteration (a cap of 0 from
+    the guess); a variant with an infinite cap in the same batch solves bit for bit as
+    without one."""
+    from dataclasses import replace
+
+    from torchgait.solve.gauss_newton import solve_batch_lm
+
+    P = small_problem(skel, slopes=(0.0, 0.15))
+    x = initial_guess(P)
+    s = replace(SolverSettings(), max_iter=6, feasible_stop=True)
+    plain = solve_batch_lm(P, x, s)
+    capped = solve_batch_lm(P, x, s, cost_cap=torch.tensor([0.0, float("inf")],
+                                                            dtype=x.dtype))
+    assert capped.status[0] == "max_iter" and int(capped.iterations[0]) == 1
+    assert int(plain.iterations[0]) > 1
+    assert torch.equal(capped.x[1], plain.x[1])
+    assert capped.status[1] == plain.status[1]
+    assert int(capped.iterations[1]) == int(plain.iterations[1])
+
+
 def test_descent_settings_are_validated():
     with pytest.raises(ValueError, match="descent_cycles = -1: must be an integer >= 0"):
         SolverSettings(descent_cycles=-1)
@@ -919,6 +941,8 @@ def test_descent_settings_are_validated():
         SolverSettings(descent_rtol=0.0)
     with pytest.raises(ValueError, match="descent_restore_iter = 0"):
         SolverSettings(descent_restore_iter=0)
+    with pytest.raises(ValueError, match=r"descent_restore_cap = 0.5: must be 0 \(off\) or >= 1"):
+        SolverSettings(descent_restore_cap=0.5)
 
 
 def _lm_rows(skel):

@@ -1117,7 +1117,7 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
 
 def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = None,
                    progress=None, keep_jacobians: bool = False,
-                   jacobians: list | None = None) -> SolveResult:
+                   jacobians: list | None = None, cost_cap=None) -> SolveResult:
     """AL / penalty continuation with a batched Levenberg-Marquardt inner solver.
 
     Same statuses and result as `solve_batch`; `max_inner` counts LM iterations per
@@ -1131,7 +1131,10 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     sqrt(cost_scale / settings.cost_scale), its constraint rows by sqrt(rho0 / rho), the
     rows at x0 from the start's evaluation), one trial at its damping, and forms no
     Jacobian (SolverSettings.descent_restore_chord); ignored in a solve whose rows are
-    weighted.
+    weighted. cost_cap: None, or (B,) costs: a variant whose accepted step is not yet
+    within every tolerance and whose weighted cost there (its cost rows' sum of squares
+    times cost_scale) is above its cap stops there, `max_iter` (the descent's
+    restorations, SolverSettings.descent_restore_cap).
     """
     s = settings or SolverSettings()
     t_start = time.perf_counter()
@@ -1263,6 +1266,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         gave_up = torch.zeros_like(accepted)    # a chord step that failed its one trial
         x_new, f_new, m, v = x[ii].clone(), f0.clone(), mu[ii].clone(), nu[ii].clone()
         u = run[ii].clone()
+        c_acc = torch.zeros_like(f0)    # the cost rows' sum of squares at the accepted step
         r_new = None        # (len(idx), R) constraint residuals at each variant's accepted step
         Fu_new = None       # (len(idx), M) unclamped rows there (for a chord step after it)
         for _ in range(16):
@@ -1320,6 +1324,9 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             if s.lm_reuse > 0:
                 Fu_new = Fut if Fu_new is None else torch.where(ok[:, None], Fut, Fu_new)
             f_new = torch.where(ok, ft, f_new)
+            if cost_cap is not None:
+                n_c = Ft.shape[1] - merit.tol.shape[0]
+                c_acc = torch.where(ok, (Ft[:, :n_c] ** 2).sum(-1), c_acc)
             step_small |= ok & (dx.abs().max(-1).values < 1e-12)
             accepted |= ok
             for j in ok.nonzero().flatten().tolist():
@@ -1361,6 +1368,10 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             mask[ii[check]] = True
             done |= merit.feasible_without_cost(x, mask, r_new[check])
         budget = running & ((iters >= s.max_iter) | (evals >= s.max_evals))
+        if cost_cap is not None:
+            over = torch.zeros_like(done)
+            over[ii] = accepted & ~done[ii] & (c_acc * s.cost_scale > cost_cap[ii])
+            budget |= over
         if bool((done | budget).any()):
             stop = done | budget
             changed = st.update(merit, x, stop, done, budget, s, r=r_cur[stop])

@@ -179,6 +179,13 @@ class SolverSettings:
         1.2e-8 against 1.0e-7, lower on 46 of the 64) in 2799 against 1788
         variant-iterations and 1.34 of the time (docs/benchmark_notes.md). For lower
         costs at more time; `descent_cycles: 4` makes the opposite trade.
+    descent_restore_cap: a feasibility solve of the descent stops, and its cycle is a miss,
+        at an accepted iterate that is not yet within every tolerance and costs more than
+        this times the cost the cycle must beat (the variant's cost before it); 0: off,
+        every restoration runs to its end. A restoration that has climbed above that cost
+        mostly ends above it (a miss after all); on two chains of the B = 64 sweep, 1
+        (the default) took 199 against 214 and 165 against 168 iterations to the same
+        costs, bit for bit (docs/benchmark_notes.md). Must be 0 or >= 1.
     descent_target: a cost at or below which a variant's descent phase stops (the cost
         `GaitProblem.weighted_cost` gives: summary.json's `cost_weighted`, which is its
         `cost`, the UTP term, under the default weights): a variant whose
@@ -243,6 +250,7 @@ class SolverSettings:
     descent_restore_cost_scale: float = 1.0
     descent_restore_chord: bool = False
     descent_restore_mu: float = 1e-3
+    descent_restore_cap: float = 1.0
     descent_target: float = 0.0
     feasible_stop: bool = False
 
@@ -277,6 +285,9 @@ class SolverSettings:
                   "descent_restore_mu", "lm_mu_init"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"{k} = {getattr(self, k)!r}: must be > 0")
+        if not (self.descent_restore_cap == 0 or self.descent_restore_cap >= 1):
+            raise ValueError(f"descent_restore_cap = {self.descent_restore_cap!r}: must be 0 "
+                             "(off) or >= 1")
         if not (math.isfinite(self.descent_target) and self.descent_target >= 0):
             raise ValueError(f"descent_target = {self.descent_target!r}: must be a finite "
                              "number >= 0 (0: off)")
