@@ -1009,14 +1009,8 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
                 J_g = []
                 for b in group:
                     J, rho_J, cs_J = jacobians[b]
-                    scale = torch.cat([
-                        torch.full((nc,), math.sqrt(cs_J / s.cost_scale), dtype=J.dtype,
-                                   device=J.device),
-                        torch.full((R,), math.sqrt(s.descent_rho / rho_J), dtype=J.dtype,
-                                   device=J.device)])
-                    J_g.append(torch.sparse_coo_tensor(
-                        J.indices(), J.values() * scale[J.indices()[0]], J.shape,
-                        check_invariants=False, is_coalesced=True))
+                    J_g.append(_rescaled(J, nc, math.sqrt(cs_J / s.cost_scale),
+                                         math.sqrt(s.descent_rho / rho_J)))
             for j, b in enumerate(group):
                 Fu[b], Js[b] = F_g[j].to(LINEAR_ALGEBRA_DTYPE), J_g[j]
         M = Fu[0].shape[0]
@@ -1034,6 +1028,18 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
             steps.append(-_cho_solve(g[:, None], L)[:, 0] if info == 0
                          else torch.zeros_like(g))
         return lsq.to_x(torch.stack(steps)).to(x.dtype)
+
+
+def _rescaled(J: torch.Tensor, n_cost: int, cost: float, constraints: float) -> torch.Tensor:
+    """A sparse COO J (M, n) of the LM's rows formed at other weights, its first n_cost rows
+    (the cost rows) times `cost` and the rest (the constraint rows) times `constraints`:
+    e.g. sqrt(cost_scale_J / cost_scale) and sqrt(rho / rho_J) to the weights of a solve
+    at cost_scale and rho (`cost_tangent_steps`, `solve_batch_lm`'s jacobians)."""
+    M = J.shape[0]
+    scale = torch.cat([torch.full((n_cost,), cost, dtype=J.dtype, device=J.device),
+                       torch.full((M - n_cost,), constraints, dtype=J.dtype, device=J.device)])
+    return torch.sparse_coo_tensor(J.indices(), J.values() * scale[J.indices()[0]], J.shape,
+                                   check_invariants=False, is_coalesced=True)
 
 
 def row_weights(J: torch.Tensor, rho: float, n_cost: int, scale: float) -> torch.Tensor:
@@ -1192,13 +1198,8 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         nc = Fu0.shape[1] - merit.tol.shape[0]
         for b in seeded:
             J, rho_J, cs_J = jacobians[b]
-            scale = torch.cat([
-                torch.full((nc,), math.sqrt(cs_J / s.cost_scale), dtype=J.dtype,
-                           device=J.device),
-                torch.full((Fu0.shape[1] - nc,), math.sqrt(float(st.rho[b]) / rho_J),
-                           dtype=J.dtype, device=J.device)])
-            Jb = torch.sparse_coo_tensor(J.indices(), J.values() * scale[J.indices()[0]],
-                                         J.shape, check_invariants=False, is_coalesced=True)
+            Jb = _rescaled(J, nc, math.sqrt(cs_J / s.cost_scale),
+                           math.sqrt(float(st.rho[b]) / rho_J))
             kept_J[b] = [Jb, None, Fu0[b]]
             given[b] = True
             if keep_jacobians:
