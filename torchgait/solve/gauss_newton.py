@@ -1133,11 +1133,11 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     SolverSettings.lm_row_scale), which the descent's next tangent step takes
     (`cost_tangent_steps`). jacobians: None, or per variant None or (J, rho, cost_scale)
     as in SolveResult.jacobians, a Jacobian formed near x0 at another weight: that
-    variant's first iteration is a chord step with it (its cost rows rescaled by
+    variant's first iteration takes it for the Jacobian at x0 (its cost rows rescaled by
     sqrt(cost_scale / settings.cost_scale), its constraint rows by sqrt(rho0 / rho), the
-    rows at x0 from the start's evaluation), one trial at its damping, and forms no
-    Jacobian (SolverSettings.descent_restore_chord); ignored in a solve whose rows are
-    weighted. cost_cap: None, or (B,) costs: a variant whose accepted step is not yet
+    rows at x0 from the start's evaluation), with that iteration's trials and damping as
+    usual, and forms no Jacobian (SolverSettings.descent_restore_chord); ignored in a solve
+    whose rows are weighted. cost_cap: None, or (B,) costs: a variant whose accepted step is not yet
     within every tolerance and whose weighted cost there (its cost rows' sum of squares
     times cost_scale) is above its cap stops there, `max_iter` (the descent's
     restorations, SolverSettings.descent_restore_cap).

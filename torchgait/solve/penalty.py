@@ -162,11 +162,12 @@ class SolverSettings:
         variants that the feasibility phase left short of tolerance, and for those that
         keep no descent cycle (their cost has not been seen otherwise). The restoration's
         budget is ten times larger with the L-BFGS inner solver.
-    descent_restore_chord: each feasibility solve of the descent starts with a chord step:
-        its first LM iteration takes the Jacobian that the cycle's tangent step took (the
-        last one of the feasibility solve that reached the motion, rescaled to this solve's
-        weights) instead of forming one at the stepped motion; one trial at its damping,
-        then Jacobians as usual (`solve_batch_lm`'s jacobians). A feasibility solve that
+    descent_restore_chord: each feasibility solve of the descent starts from a chord: its
+        first LM iteration takes the Jacobian that the cycle's tangent step took (the last
+        one of the feasibility solve that reached the motion, rescaled to this solve's
+        weights) instead of forming one at the stepped motion, with that iteration's
+        trials and damping as usual; later iterations form their own
+        (`solve_batch_lm`'s jacobians). A feasibility solve that
         ends after that one iteration forms no Jacobian, and hands the same one on to the
         next cycle. With the LM inner solver only. Off by default: at B = 64 along chains
         of slopes it took a fifth fewer evaluations (median 35 against 45 per variant) in
