@@ -1,7 +1,7 @@
 """Where the time of one torchgait evaluation and one solver iteration goes.
 
     python scripts/profile_solve.py [--batch 1] [--evals 5] [--threads 1] [--compile]
-    python scripts/profile_solve.py --solve configs/level.yaml [--threads 2]
+    python scripts/profile_solve.py --solve configs/level.yaml [--threads 2] [--cycles]
     python scripts/profile_solve.py --jacobian-batches 1,4,16 [--evals 5] [--threads 2]
 
 On the paper's level walk (configs/level.yaml; --batch B tiles it into B variants):
@@ -20,6 +20,10 @@ and the LM solver, as `torchgait solve` runs it), its wall time split by timers 
 pieces of solve/gauss_newton.py (the Jacobian, the normal equations, the active-set steps
 and their Cholesky factorisations, the trial residuals), with call counts, and by phase
 (kinematic, feasibility, full, polish, each descent round): iterations and seconds.
+With --cycles too, every feasibility solve of the descent phase (one per cycle and
+variant): the cost at the motion its cycle's step reached and at its end, the worst
+constraint family at that motion (violation / tolerance), its iterations and status. This
+costs one more evaluation per restoration (in the wall time, not in the pieces).
 
 With --jacobian-batches B1,B2,..., instead: for the level walk tiled into each B, the
 median time of one evaluation and of one LM Jacobian (the coloured forward-mode sparse
@@ -229,8 +233,33 @@ def try_compile(B):
         return dict(eager_s=t_eager, error=f"{type(e).__name__}: {str(e)[:500]}")
 
 
-def time_solve(config: str) -> dict:
-    """Wall time of one solve of `config`, split among the LM solver's pieces (s, calls)."""
+def _restoration_log(gn, log: list):
+    """A stand-in for gn.solve_batch_lm that appends one entry per variant of each descent
+    restoration (a solve with a cost and feasible_stop) to log: the cost and the worst
+    family (violation / tolerance) at its start, the cost at its end, iterations, status."""
+    orig = gn.solve_batch_lm
+
+    @functools.wraps(orig)
+    def logged(problem, x0, settings=None, **kw):
+        res = orig(problem, x0, settings, **kw)
+        if settings is not None and settings.feasible_stop and problem.has_cost():
+            with torch.no_grad():
+                ev = problem.evaluate(x0)
+                c0 = problem.weighted_cost(ev).tolist()
+                viol = {k: (v / problem.settings.tol(k)).tolist()
+                        for k, v in problem.violations(ev).items()}
+            for j in range(x0.shape[0]):
+                fam = max(viol, key=lambda k: viol[k][j])
+                log.append(dict(start_cost=c0[j], end_cost=float(res.cost[j]),
+                                worst_family=fam, worst_violation=viol[fam][j],
+                                iterations=int(res.iterations[j]), status=res.status[j]))
+        return res
+    return orig, logged
+
+
+def time_solve(config: str, cycles: bool = False) -> dict:
+    """Wall time of one solve of `config`, split among the LM solver's pieces (s, calls);
+    cycles: and the descent's restorations, one entry each (`_restoration_log`)."""
     import collections
     import importlib
 
@@ -275,6 +304,11 @@ def time_solve(config: str) -> dict:
               (gn._LSQ, "factor", "  of it: cholesky", False),
               (gn._LSQ, "trial", "trial residuals", False)]
     saved = [(obj, name, obj.__dict__[name]) for obj, name, _, _ in pieces]
+    restorations: list = []
+    if cycles:
+        orig, logged = _restoration_log(gn, restorations)
+        saved.append((gn, "solve_batch_lm", orig))
+        gn.solve_batch_lm = logged
     try:
         for obj, name, label, static in pieces:
             fn = timed(getattr(obj, name), label)
@@ -283,8 +317,8 @@ def time_solve(config: str) -> dict:
         sol = solve(load_config(config), progress=on_iteration)
         wall = time.perf_counter() - t0
     finally:
-        for obj, name, orig in saved:
-            setattr(obj, name, orig)
+        for obj, name, fn in saved:
+            setattr(obj, name, fn)
     R = sol.result
     out = dict(config=config, wall_s=wall, status=list(R.status), phases=phases,
                iterations=R.iterations.tolist(), evaluations=R.evaluations.tolist(),
@@ -299,6 +333,13 @@ def time_solve(config: str) -> dict:
     for k, v in phases.items():
         print(f"  {k:32s} {v['s']:8.2f} s {100 * v['s'] / wall:5.1f} %  "
               f"{v['iterations']:6d} iterations")
+    if cycles:
+        out["restorations"] = restorations
+        print("  the descent's restorations, in the order run: cost at the stepped motion ->"
+              " at the end, the worst family there / tolerance, iterations, status")
+        for e in restorations:
+            print(f"    {e['start_cost']:9.2e} -> {e['end_cost']:9.2e}  {e['worst_family']:>14s}"
+                  f" {e['worst_violation']:9.3g}  {e['iterations']:3d}  {e['status']}")
     return out
 
 
@@ -358,9 +399,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="profile.json")
     ap.add_argument("--solve", metavar="CONFIG",
                     help="time one whole solve of CONFIG by the LM solver's pieces instead")
+    ap.add_argument("--cycles", action="store_true",
+                    help="with --solve: log every descent restoration's start and end")
     ap.add_argument("--jacobian-batches", type=_batches, metavar="B1,B2,...",
                     help="time the LM Jacobian per gait at these batch sizes instead")
     args = ap.parse_args(argv)
+    if args.cycles and not args.solve:
+        ap.error("--cycles goes with --solve CONFIG")
     torch.set_num_threads(args.threads)
     if args.jacobian_batches:
         res = dict(threads=args.threads, torch=torch.__version__,
@@ -370,7 +415,7 @@ def main(argv=None) -> int:
     if args.solve:
         if not Path(args.solve).is_file():
             ap.error(f"--solve {args.solve}: no such config file")
-        res = time_solve(args.solve)
+        res = time_solve(args.solve, cycles=args.cycles)
         Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
         return 0
     install_labels()

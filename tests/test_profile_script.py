@@ -48,3 +48,33 @@ def test_solve_timing_mode_splits_the_wall_time_by_piece_and_phase(load_script, 
     assert 1 <= sum(v["iterations"] for v in ph.values()) <= int(out["iterations"][0])
     assert 0 < sum(v["s"] for v in ph.values()) <= out["wall_s"]
     assert "by phase" in capsys.readouterr().out
+
+
+def test_solve_timing_mode_logs_each_descent_restoration(load_script, tmp_path, capsys):
+    import importlib
+
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    orig = gn.solve_batch_lm
+    mod = load_script("profile_solve")
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(
+        "name: tiny\n"
+        "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
+        "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
+        "solver: {descent_cycles: 2}\n")
+    threads = torch.get_num_threads()
+    try:
+        out = mod.time_solve(str(cfg), cycles=True)
+    finally:
+        torch.set_num_threads(threads)
+    assert gn.solve_batch_lm is orig                 # the stand-in is taken out again
+    assert out["status"] == ["converged"]
+    log = out["restorations"]
+    # one variant: one entry per descent round, each with that round's LM iterations
+    rounds = sorted(k for k in out["phases"] if k.startswith("descent "))
+    assert 1 <= len(log) <= 2 and len(log) == len(rounds)
+    assert [e["iterations"] for e in log] == [out["phases"][k]["iterations"] for k in rounds]
+    for e in log:
+        assert e["start_cost"] >= 0 and e["end_cost"] >= 0
+        assert e["worst_violation"] >= 0 and e["status"] in ("converged", "max_iter")
+    assert "the descent's restorations" in capsys.readouterr().out
