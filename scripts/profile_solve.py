@@ -322,10 +322,12 @@ def time_solve(config: str, cycles: bool = False) -> dict:
     R = sol.result
     out = dict(config=config, wall_s=wall, status=list(R.status), phases=phases,
                iterations=R.iterations.tolist(), evaluations=R.evaluations.tolist(),
+               cost=R.cost.tolist(),
                pieces={lb: dict(s=secs[lb], calls=calls[lb]) for _, _, lb, _ in pieces
                        if lb in secs})
     print(f"{config}: {wall:.1f} s, status {out['status']}, iterations {out['iterations']}, "
-          f"evaluations {out['evaluations']}")
+          f"evaluations {out['evaluations']}, costs "
+          + " ".join(f"{c:.3g}" for c in out["cost"]))
     for k, v in out["pieces"].items():
         print(f"  {k:32s} {v['s']:8.2f} s {100 * v['s'] / wall:5.1f} %  {v['calls']:6d} calls")
     print("  by phase (the first iteration's time includes the process's first Jacobian:")

@@ -68,7 +68,7 @@ def test_solve_timing_mode_logs_each_descent_restoration(load_script, tmp_path, 
     finally:
         torch.set_num_threads(threads)
     assert gn.solve_batch_lm is orig                 # the stand-in is taken out again
-    assert out["status"] == ["converged"]
+    assert out["status"] == ["converged"] and len(out["cost"]) == 1
     log = out["restorations"]
     # one variant: one entry per descent round, each with that round's LM iterations
     rounds = sorted(k for k in out["phases"] if k.startswith("descent "))
