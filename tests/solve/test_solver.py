@@ -461,6 +461,25 @@ def test_jacobian_pattern_does_not_depend_on_the_variant_that_finds_it(skel, mon
     assert torch.equal(pats[0], pats[1])
 
 
+def test_layout_of_a_structure_is_made_once_and_shared_by_later_solver_objects(skel):
+    """Every LM solve and descent step makes its own `_LSQ`; the pattern's entries, their
+    column-major order and the colours come from the first one of the structure (cached,
+    the same tensors), and are what the pattern gives."""
+    P = small_problem(skel)
+    x = initial_guess(P)
+    lam, rho = torch.zeros(1, 1, dtype=x.dtype), torch.full((1,), 10.0, dtype=x.dtype)
+    first, second = _LSQ(P, SolverSettings()), _LSQ(P, SolverSettings())
+    first.layout(P, x, lam, rho)
+    second.layout(P, x, lam, rho)
+    for k in ("pattern", "colors", "nz_rows", "nz_cols", "t_order"):
+        assert getattr(second, k) is getattr(first, k), k
+    rows, cols = first.pattern.nonzero(as_tuple=True)
+    assert torch.equal(first.nz_rows, rows) and torch.equal(first.nz_cols, cols)
+    key = first.nz_cols * first.pattern.shape[0] + first.nz_rows
+    assert bool((key[first.t_order].diff() > 0).all())      # column-major, each entry once
+    assert torch.equal(first.t_order.sort().values, torch.arange(rows.numel()))
+
+
 def test_pattern_check_finds_a_missing_entry_and_the_pattern_is_the_dense_union(skel,
                                                                                 monkeypatch):
     """`pattern_holds` accepts the structural pattern at a new point and rejects it with any

@@ -507,14 +507,17 @@ class _LSQ:
                                               if sub.settings.cost_weights.get(t, 0)))
             if key not in _COLORINGS:
                 pat = self._pattern(sub, x, lam, rho)
-                _COLORINGS[key] = (pat, _coloring(key, pat))
-            self.pattern, self.colors = _COLORINGS[key]
+                rows, cols = pat.nonzero(as_tuple=True)
+                # the sparse Jacobians' entries (the pattern's, row-major) in column-major
+                # order: their transposes' layout, so the normal equations need no sort
+                # (`weighted_normal`). Kept with the colours: a descent's every cycle makes
+                # new solver objects (17 ms each on the paper's walk for these two)
+                _COLORINGS[key] = (pat, _coloring(key, pat), rows, cols,
+                                   torch.argsort(cols * pat.shape[0] + rows))
+            self.pattern, self.colors, self.nz_rows, self.nz_cols, self.t_order = \
+                _COLORINGS[key]
             self._key = key
             self.n_colors = int(self.colors.max()) + 1
-            self.nz_rows, self.nz_cols = self.pattern.nonzero(as_tuple=True)
-            # the sparse Jacobians' entries (the pattern's, row-major) in column-major order:
-            # their transposes' layout, so the normal equations need no sort (`weighted_normal`)
-            self.t_order = torch.argsort(self.nz_cols * self.pattern.shape[0] + self.nz_rows)
 
     def _ordering(self) -> dict | None:
         """`_factor_layout` of this problem's pattern (known after its first Jacobian), or
