@@ -341,6 +341,14 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
          f"cyipopt {info['cyipopt']}; Ipopt {info['ipopt']}.", "",
          f"Command: `{info['command']}` ({info['total_s'] / 60:.1f} min in all).", "",
          _cache_line(info.get("pattern_cache")), "",
+         *([] if info.get("malloc_tuned") is None else [
+             "The C allocator " + ("kept the solver's large blocks for reuse (glibc's "
+                                     "mallopt, torchgait/malloc.py; TORCHGAIT_MALLOC=off "
+                                     "leaves it alone)."
+                                     if info["malloc_tuned"] else
+                                     "was left at its defaults (TORCHGAIT_MALLOC=off, or not "
+                                     "glibc)."),
+             ""]),
          f"torchgait: `{info['solver']}`, budget per variant and phase "
          f"max_evals = {info['max_evals']}, max_iter = {info['max_iter']} "
          "(each phase the settings run gets it). Times are wall seconds "
@@ -556,6 +564,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
     args = ap.parse_args(argv)
+    from torchgait.malloc import tune_malloc
+
+    malloc_tuned = tune_malloc()   # as torchgait's CLI and worker processes do (malloc.py)
     out = Path(args.out)
     # checked before any solve: a run of an hour must not end on an unwritable report
     if out.is_dir():
@@ -677,6 +688,7 @@ def main(argv=None) -> int:
                 continuation=args.continuation or None, **flags,
                 peer_cold_share=None if chains is None else len(chains) / peer_B,
                 defaults=dict(vars(SolverSettings())), pattern_cache=pattern_cache,
+                malloc_tuned=malloc_tuned,
                 **_versions(),
                 notes=["No GPU was available to this run: `--device cuda` was not measured."]
                 if device.type == "cpu" else [])

@@ -406,6 +406,9 @@ def main(argv=None) -> int:
     ap.add_argument("--jacobian-batches", type=_batches, metavar="B1,B2,...",
                     help="time the LM Jacobian per gait at these batch sizes instead")
     args = ap.parse_args(argv)
+    from torchgait.malloc import tune_malloc
+
+    tune_malloc()   # as torchgait's CLI and worker processes do (torchgait/malloc.py)
     if args.cycles and not args.solve:
         ap.error("--cycles goes with --solve CONFIG")
     torch.set_num_threads(args.threads)

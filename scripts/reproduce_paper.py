@@ -46,6 +46,9 @@ def main(argv=None) -> int:
     ap.add_argument("--utp-top", choices=["spine3", "shoulders"], default=None,
                     help="override cost.utp_top of the three configs")
     args = ap.parse_args(argv)
+    from torchgait.malloc import tune_malloc
+
+    tune_malloc()   # as torchgait's CLI and worker processes do (torchgait/malloc.py)
     if args.samples_per_segment is not None and args.samples_per_segment < 1:
         ap.error(f"--samples-per-segment {args.samples_per_segment}: allowed is an integer >= 1")
 

@@ -52,6 +52,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--out", type=Path, default=None, help="a JSON file of the figures")
     args = ap.parse_args(argv)
+    from torchgait.malloc import tune_malloc
+
+    tune_malloc()   # as torchgait's CLI and worker processes do (torchgait/malloc.py)
     names = {f.name for f in fields(SolverSettings)}
     over = dict(_override(t, names) for t in args.set)
     if args.threads:

@@ -19,6 +19,7 @@ from .dynamics import slope_gravity
 from .gait.guess import initial_guess
 from .gait.problem import GaitProblem, ProblemSettings
 from .gait.stepping import make_plan, walk_stages
+from .malloc import tune_malloc
 from .model.anthropometry import Anthropometry, scale_skeleton
 from .model.skeleton import load_skeleton
 from .solve.penalty import SolveResult, SolverSettings, solve_batch
@@ -342,6 +343,7 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
 # ------------------------------------------------------------------ worker processes
 def _worker_init(threads: int) -> None:
     torch.set_num_threads(threads)
+    tune_malloc()
 
 
 def _solve_chunk(variants, device, dtype, x0, settings) -> tuple:

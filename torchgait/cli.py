@@ -559,6 +559,9 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
+    from .malloc import tune_malloc
+
+    tune_malloc()       # the solver's large blocks kept for reuse (torchgait/malloc.py)
     return args.func(args)
 
 

@@ -24,7 +24,10 @@ from .dataset import DatasetError, solve_shard
 def _task(shard: int, variants: list, shard_dir: str) -> dict:
     import torch
 
+    from ..malloc import tune_malloc
+
     torch.set_num_threads(1)
+    tune_malloc()
     return solve_shard(shard, variants, shard_dir, workers=1)   # one CPU per task
 
 

@@ -1249,11 +1249,16 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             F = Fu * act
             normal = [lsq.masked_normal(J, a, f, lsq.lm_order)
                       for J, a, f in zip(Js, act, Fu, strict=True)]
-            JtJ = torch.stack([a for a, _ in normal])
-            g = torch.stack([b for _, b in normal])
-            g = g[..., None]
             # the per-variant matrices go once stacked (64 of n x n are 841 MB); the stack
-            # stays, since damping_scale's means over its strided diagonals round as they do
+            # stays, since damping_scale's means over its strided diagonals round as they
+            # do. One variant (a chain's, a worker's) needs no copy: the same (1, n, n)
+            # layout as a view (13 MB a copy on the paper's walk, about 6 ms an iteration)
+            if len(normal) == 1:
+                JtJ, g = normal[0][0][None], normal[0][1][None]
+            else:
+                JtJ = torch.stack([a for a, _ in normal])
+                g = torch.stack([b for _, b in normal])
+            g = g[..., None]
             del normal
         evals[ii] += (~skip).long()
         # (len(idx), R) their rows' weights, once the first Jacobians have set them
