@@ -9,7 +9,8 @@ blocks up to 32 MiB from the heap (M_MMAP_THRESHOLD, its largest allowed value) 
 keep up to 512 MiB of freed memory at the heap's top (M_TRIM_THRESHOLD) for reuse: the
 process's peak memory is the same, it gives memory back later. On the B = 64 sweep's chain
 at 1.68 m (one process, one thread) the chain took 0.91 of the time in three alternating
-pairs, the same iterations to the bit (docs/benchmark_notes.md).
+pairs, and the whole sweep (two worker processes) about 0.94, the same iterations to the
+bit (docs/benchmark_notes.md).
 
 torchgait's own processes call it: the CLI, the worker processes of `api.solve_in_processes`,
 the Ray tasks of a dataset and the scripts. A program that uses the API in its own process
