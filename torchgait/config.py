@@ -16,7 +16,7 @@ dataclass field below. Sections and what they hold:
     discretization  segments_per_stage, samples_per_segment, tolerances {family: tol},
                     yaw_rows (split | abs: the yaw bound's residual rows)
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
-                    hinge), lm_jacobian (pointwise | colours | direct), lm_factor
+                    hinge), active_set_sweeps (>= 1), lm_jacobian (pointwise | colours | direct), lm_factor
                     (envelope | dense), lm_damping
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
                     lm_damping_update (gain | fixed), lm_damping_run (>= 1),
@@ -244,6 +244,7 @@ class SolverSection:
     method: str = "al"
     inner: str = "lm"
     lm_step: str = "active_set"
+    active_set_sweeps: int = 8
     lm_jacobian: str = "pointwise"
     lm_factor: str = "envelope"
     lm_damping: str = "adaptive"
@@ -608,6 +609,7 @@ _SCHEMA: dict[str, Any] = {
         "method": _choice("al", "penalty"),
         "inner": _choice("lm", "lbfgs"),
         "lm_step": _choice("hinge", "active_set"),
+        "active_set_sweeps": _int(1),
         "lm_jacobian": _choice("pointwise", "colours", "direct"),
         "lm_factor": _choice("envelope", "dense"),
         "lm_damping": _choice("adaptive", "marquardt", "geometric"),

@@ -73,6 +73,15 @@ class SolverSettings:
         "active_set" minimises the piecewise-quadratic model in which every inequality the
         step would violate counts too (semismooth Newton with an exact line search, at most
         active_set_sweeps linear solves per trial step).
+    active_set_sweeps: the active-set step's budget of sweeps; past it the step is the
+        lowest point of the model its sweeps reached (each sweep descends it). 8 (the
+        default) against 20, side by side at B = 64 along chains of slopes: 1717 against
+        1732 variant-iterations in 0.70 of the time (medians of three runs each,
+        alternating), costs the same in geometric mean (1.04, lower on 36 of the 64); the
+        paper's walks and the B = 4 sweep 368 against 301 iterations in the same time, costs
+        lower on 5 of the 7 (the 0.15 incline's 9.5e-5 against 7.2e-7 higher). The long
+        sweeps of a step are its costly ones: each brings rows that entered the active set
+        for the first time into its triangular solves (docs/benchmark_notes.md).
     lm_jacobian: how the LM Jacobian is formed (solve/jacobian.py): "pointwise" (the
         default; the chain rule through the samples' coordinates, whose body quantities are
         pointwise in time), "colours" (written-out forward mode of the body along each
@@ -231,7 +240,7 @@ class SolverSettings:
     probes: int = 8
     max_step: float = 0.2
     lm_step: str = "active_set"
-    active_set_sweeps: int = 20
+    active_set_sweeps: int = 8
     lm_jacobian: str = "pointwise"
     lm_factor: str = "envelope"
     lm_damping: str = "adaptive"
