@@ -79,9 +79,8 @@ class SolverSettings:
         1732 variant-iterations in 0.70 of the time (medians of three runs each,
         alternating), costs the same in geometric mean (1.04, lower on 36 of the 64); the
         paper's walks and the B = 4 sweep 368 against 301 iterations in the same time, costs
-        lower on 5 of the 7 (the 0.15 incline's 9.5e-5 against 7.2e-7 higher). The long
-        sweeps of a step are its costly ones: each brings rows that entered the active set
-        for the first time into its triangular solves (docs/benchmark_notes.md).
+        lower on 5 of the 7 (the 0.15 incline's 9.5e-5 against 7.2e-7 higher;
+        docs/benchmark_notes.md).
     lm_jacobian: how the LM Jacobian is formed (solve/jacobian.py): "pointwise" (the
         default; the chain rule through the samples' coordinates, whose body quantities are
         pointwise in time), "colours" (written-out forward mode of the body along each
