@@ -5,6 +5,17 @@ import json
 import torch
 
 
+def _tiny_config(tmp_path, solver: str):
+    """A one-step walk with two segments per stage and the given `solver:` section."""
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(
+        "name: tiny\n"
+        "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
+        "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
+        f"solver: {solver}\n")
+    return cfg
+
+
 def test_jacobian_timing_mode_writes_per_gait_times(load_script, tmp_path, capsys):
     mod = load_script("profile_solve")
     out = tmp_path / "jac.json"
@@ -27,12 +38,7 @@ def test_jacobian_timing_mode_writes_per_gait_times(load_script, tmp_path, capsy
 def test_solve_timing_mode_splits_the_wall_time_by_piece_and_phase(load_script, tmp_path,
                                                                    capsys):
     mod = load_script("profile_solve")
-    cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(
-        "name: tiny\n"
-        "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
-        "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
-        "solver: {max_evals: 6, max_inner: 3, max_iter: 6, descent_cycles: 1}\n")
+    cfg = _tiny_config(tmp_path, "{max_evals: 6, max_inner: 3, max_iter: 6, descent_cycles: 1}")
     threads = torch.get_num_threads()
     try:
         out = mod.time_solve(str(cfg))
@@ -56,12 +62,7 @@ def test_solve_timing_mode_logs_each_descent_restoration(load_script, tmp_path, 
     gn = importlib.import_module("torchgait.solve.gauss_newton")
     orig = gn.solve_batch_lm
     mod = load_script("profile_solve")
-    cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(
-        "name: tiny\n"
-        "plan: {n_steps: 1, start_toe: [-0.5, 0.0, 0.0], end_toe: [-0.5, 0.0, 0.0]}\n"
-        "discretization: {segments_per_stage: 2, samples_per_segment: 1}\n"
-        "solver: {descent_cycles: 2}\n")
+    cfg = _tiny_config(tmp_path, "{descent_cycles: 2}")
     threads = torch.get_num_threads()
     try:
         out = mod.time_solve(str(cfg), cycles=True)
