@@ -16,8 +16,8 @@ dataclass field below. Sections and what they hold:
     discretization  segments_per_stage, samples_per_segment, tolerances {family: tol},
                     yaw_rows (split | abs: the yaw bound's residual rows)
     solver          method (al | penalty), inner (lm | lbfgs), lm_step (active_set |
-                    hinge), active_set_sweeps (>= 1), lm_jacobian (pointwise | colours | direct), lm_factor
-                    (envelope | dense), lm_damping
+                    hinge), active_set_sweeps (>= 1), lm_jacobian (pointwise |
+                    colours | direct), lm_factor (envelope | dense), lm_damping
                     (adaptive | marquardt | geometric), lm_damping_switch (> 0),
                     lm_damping_update (gain | fixed), lm_damping_run (>= 1),
                     lm_row_scale (>= 0, 0 off), lm_geodesic (>= 0, 0 off),

@@ -6,11 +6,12 @@ on the paper's walk, n = 1282). Under glibc's defaults such a block is often ret
 system when it is freed (unmapped, or trimmed from the top of the heap) and faulted in
 again, page by page, at the next allocation. `tune_malloc` asks glibc (mallopt) to serve
 blocks up to 32 MiB from the heap (M_MMAP_THRESHOLD, its largest allowed value) and to
-keep up to 512 MiB of freed memory at the heap's top (M_TRIM_THRESHOLD) for reuse: the
-process's peak memory is the same, it gives memory back later. On the B = 64 sweep's chain
-at 1.68 m (one process, one thread) the chain took 0.91 of the time in three alternating
-pairs, and the whole sweep (two worker processes) about 0.94, the same iterations to the
-bit (docs/benchmark_notes.md).
+keep up to 512 MiB of freed memory at the heap's top (M_TRIM_THRESHOLD) for reuse. The
+process holds on to freed memory longer; the peak was no higher at B = 64 (the benchmark's
+resident-set growth, the workers' included: 774 against 796 to 808 MiB, with the two other
+changes measured beside it). One chain of the B = 64 sweep (one process, one thread) took
+0.91 of the time in three alternating pairs, and the whole sweep (two worker processes)
+about 0.94, the same iterations to the bit (docs/benchmark_notes.md).
 
 torchgait's own processes call it: the CLI, the worker processes of `api.solve_in_processes`,
 the Ray tasks of a dataset and the scripts. A program that uses the API in its own process
