@@ -213,6 +213,10 @@ def test_settings_are_validated():
         SolverSettings(rho_init=0.0)
     with pytest.raises(ValueError, match="lm_step"):
         SolverSettings(lm_step="newton")
+    with pytest.raises(ValueError, match="active_set_sweeps = 0: must be an integer >= 1"):
+        SolverSettings(active_set_sweeps=0)
+    with pytest.raises(ValueError, match="active_set_sweeps = 2.5: must be an integer >= 1"):
+        SolverSettings(active_set_sweeps=2.5)
     with pytest.raises(ValueError, match="lm_jacobian = 'reverse'"):
         SolverSettings(lm_jacobian="reverse")
     with pytest.raises(ValueError, match="lm_row_scale = -1.0: must be a finite number >= 0"):

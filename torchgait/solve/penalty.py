@@ -268,6 +268,9 @@ class SolverSettings:
             raise ValueError(f"method = {self.method!r}: allowed 'al' or 'penalty'")
         if self.lm_step not in ("hinge", "active_set"):
             raise ValueError(f"lm_step = {self.lm_step!r}: allowed 'hinge' or 'active_set'")
+        if not (isinstance(self.active_set_sweeps, int) and self.active_set_sweeps >= 1):
+            raise ValueError(f"active_set_sweeps = {self.active_set_sweeps!r}: must be an "
+                             "integer >= 1")
         if self.lm_jacobian not in JACOBIAN_MODES:
             raise ValueError(f"lm_jacobian = {self.lm_jacobian!r}: allowed "
                              + ", ".join(map(repr, JACOBIAN_MODES)))
