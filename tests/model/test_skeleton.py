@@ -348,6 +348,21 @@ def test_invalid_yaml_text(tmp_path):
     assert "YAML" in str(info.value)
 
 
+def test_model_parser_reads_what_safe_load_reads_and_names_the_line(tmp_path):
+    from torchgait.model import skeleton as sk
+
+    text = default_model_path().read_text(encoding="utf-8")
+    assert yaml.load(text, Loader=sk._YAML_LOADER) == yaml.safe_load(text)
+    path = tmp_path / "broken.yaml"
+    path.write_text("name: x\nsegments: [a, b\nlengths: {}\n")
+    with pytest.raises(ModelError, match="line 2"):
+        load_skeleton(path)
+    # the safe constructor either way: no Python objects from a model file
+    path.write_text("name: !!python/object/apply:os.getcwd []\n")
+    with pytest.raises(ModelError, match="not valid YAML"):
+        load_skeleton(path)
+
+
 @pytest.mark.parametrize("text", ["just some prose, not a model\n", "- 1\n- 2\n", ""])
 def test_yaml_that_is_not_a_mapping(tmp_path, text):
     path = tmp_path / "prose.txt"

@@ -286,6 +286,13 @@ def _check_keys(d: dict, allowed: set[str], where: str):
         raise ModelError(f"{where}: unknown key(s) {sorted(extra)}; allowed: {sorted(allowed)}")
 
 
+# libyaml's parser where PyYAML has it, with the safe constructor: the same data as
+# yaml.safe_load (the constructor and resolver are PyYAML's own), the paper's model in 4
+# against 26 ms. A sweep builds its problem once per chain link and worker, which made the
+# pure-Python parser a few percent of a solve; without libyaml, PyYAML's SafeLoader.
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def load_skeleton(path=None, *, dtype=torch.float64, device=None) -> Skeleton:
     """Load a model YAML file into a B=1 Skeleton; `path=None` loads the paper's model.
 
@@ -302,7 +309,7 @@ def load_skeleton(path=None, *, dtype=torch.float64, device=None) -> Skeleton:
     except ValueError as e:  # a NUL byte in the path
         raise ModelError(f"model file {str(path)!r} cannot be read: {e}") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_YAML_LOADER)
     except yaml.YAMLError as e:
         raise ModelError(f"model file {str(path)!r} is not valid YAML: {e}") from None
     try:
