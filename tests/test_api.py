@@ -174,7 +174,7 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase(monkeypatch):
     off = solve_phases(P, x0, SolverSettings(descent_cycles=0))
     steps, restorations = [], []
 
-    def nan_steps(problem, x, settings, jacobians=None):
+    def nan_steps(problem, x, settings, jacobians=None, **kw):
         steps.append(x.shape[0])
         return torch.full_like(x, float("nan"))
 
@@ -224,9 +224,9 @@ def test_descent_restore_chord_hands_each_restoration_its_steps_jacobian(monkeyp
             calls.append((kw.get("jacobians"), res.jacobians))
         return res
 
-    def steps(problem, x, settings, lsq=None, jacobians=None):
+    def steps(problem, x, settings, lsq=None, jacobians=None, **kw):
         given_to_steps.append(jacobians)
-        return tangent(problem, x, settings, lsq, jacobians=jacobians)
+        return tangent(problem, x, settings, lsq, jacobians=jacobians, **kw)
 
     monkeypatch.setattr(gn, "solve_batch_lm", restorations)
     monkeypatch.setattr(gn, "cost_tangent_steps", steps)
@@ -309,10 +309,10 @@ def test_descent_restore_cap_caps_each_restoration_at_the_cost_to_beat(monkeypat
             caps.append(kw.get("cost_cap"))
         return lm(problem, x, settings, progress, **kw)
 
-    def steps(problem, x, settings, lsq=None, jacobians=None):
+    def steps(problem, x, settings, lsq=None, jacobians=None, **kw):
         with torch.no_grad():
             starts.append(problem.weighted_cost(problem.evaluate(x)))
-        return tangent(problem, x, settings, lsq, jacobians=jacobians)
+        return tangent(problem, x, settings, lsq, jacobians=jacobians, **kw)
 
     monkeypatch.setattr(gn, "solve_batch_lm", restorations)
     monkeypatch.setattr(gn, "cost_tangent_steps", steps)

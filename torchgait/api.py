@@ -662,6 +662,9 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
     # its last step, which a cycle after a miss takes again (x has not moved: the same step)
     chord: list = [None] * B
     last_dx: list = [None] * B
+    # and the evaluation at its motion from that restoration (SolveResult.at_x), for the
+    # step's rows there
+    at_x: list = [None] * B
     while bool(todo.any()):
         rounds += 1
         idx = todo.nonzero().flatten().tolist()
@@ -674,7 +677,8 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
             sel = new if len(new) < len(idx) else None
             dx_new = cost_tangent_steps(sub if sel is None else sub.select(sel),
                                         x if sel is None else x[sel], s,
-                                        jacobians=[chord[idx[j]] for j in new])
+                                        jacobians=[chord[idx[j]] for j in new],
+                                        evaluations=[at_x[idx[j]] for j in new])
             for k, j in enumerate(new):
                 dx[j] = dx_new[k]
                 last_dx[idx[j]] = dx_new[k]
@@ -687,7 +691,7 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
         big = dx.abs().max(-1, keepdim=True).values.clamp(min=1e-300)
         dx = dx * (s.max_step / big).clamp(max=1.0)
         a = alpha[idx][:, None].to(x.device)
-        kw = {"keep_jacobians": True} if lm else {}
+        kw = {"keep_jacobians": True, "keep_evaluations": True} if lm else {}
         if lm and s.descent_restore_chord:
             kw["jacobians"] = [chord[b] for b in idx]
         if lm and s.descent_restore_cap > 0:
@@ -712,6 +716,7 @@ def _descent(P: GaitProblem, res, settings: SolverSettings, run, progress) -> to
                 alpha[b] = min(1.0, 2 * float(alpha[b]))
                 misses[b] = 0
                 chord[b] = rs.jacobians[j] if rs.jacobians is not None else None
+                at_x[b] = rs.at_x[j] if rs.at_x is not None else None
                 last_dx[b] = None
                 if cb - cn < s.descent_rtol * cb or cn <= target:
                     todo[b] = False

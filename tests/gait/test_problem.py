@@ -118,6 +118,54 @@ def test_batched_evaluate_equals_single_variant_problems(problem, x_guess):
         assert float((e1.zmp[0] - ev.zmp[b]).abs().max()) <= 1e-12
 
 
+def _fields(ev):
+    """Every tensor of an Evaluation (its kin, body, residuals and cost too), by name."""
+    from dataclasses import fields, is_dataclass
+
+    out = {}
+
+    def walk(name, v):
+        if isinstance(v, torch.Tensor):
+            out[name] = v
+        elif isinstance(v, dict):
+            for k, u in v.items():
+                walk(f"{name}.{k}", u)
+        elif isinstance(v, tuple):
+            for k, u in zip(v._fields, v, strict=True):
+                walk(f"{name}.{k}", u)
+        elif is_dataclass(v):
+            for f in fields(v):
+                walk(f"{name}.{f.name}", getattr(v, f.name))
+        else:
+            assert v is None, name
+    walk("ev", ev)
+    return out
+
+
+def test_take_evaluation_is_the_sub_problems_evaluation_to_the_bit(problem, x_guess):
+    """What the LM solver's result and the descent's tangent steps take instead of an
+    evaluation of their own: the rows of a batch's evaluation are the evaluation of those
+    variants alone, to the bit (the evaluation is pointwise per variant), but for the
+    reported trunk tilt, whose atan2 rounds by the batch's size (neither reads it), and the
+    rows of one variant each cat back to the batch's."""
+    from torchgait.gait.problem import cat_evaluations, take_evaluation
+
+    ev = problem.evaluate(x_guess)
+    whole = _fields(ev)
+    assert len(whole) > 40
+    for idx in ([1], [0, 2], [2, 0]):
+        alone = _fields(problem.select(idx).evaluate(x_guess[idx]))
+        taken = _fields(take_evaluation(ev, idx))
+        assert alone.keys() == taken.keys() == whole.keys()
+        for k in alone:
+            if k == "ev.tilt":
+                torch.testing.assert_close(taken[k], alone[k], rtol=1e-15, atol=1e-16)
+            else:
+                assert torch.equal(taken[k], alone[k]), (idx, k)
+    back = _fields(cat_evaluations([take_evaluation(ev, [b]) for b in range(problem.B)]))
+    assert all(torch.equal(back[k], whole[k]) for k in whole)
+
+
 def test_variants_see_their_own_slope(problem, x_guess):
     # same motion, different gravity: friction and ZMP residuals differ, kinematics do not
     x = x_guess[:1].expand(3, -1)

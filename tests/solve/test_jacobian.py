@@ -212,9 +212,9 @@ def test_a_jacobian_given_the_body_at_its_point_is_the_same_bit_for_bit():
     _, r, _ = lsq.merit.violation_at(x, torch.ones(P.B, dtype=torch.bool))
     lam, rho = 0.1 * torch.ones_like(r), torch.full((P.B,), 10.0, dtype=x.dtype)
     F0, J0 = lsq.sparse_jacobian(P, x, lam, rho, clamp=False)
-    Ft, rt, body = lsq.trial(P, x, lam, rho, clamp=False)
+    Ft, rt, ev = lsq.trial(P, x, lam, rho, clamp=False)
     assert torch.equal(Ft, F0) and torch.equal(rt, lsq.merit.residuals(P.evaluate(x)))
-    per = [tuple(take_variants(p, [b]) for p in body) for b in range(P.B)]
+    per = [tuple(take_variants(p, [b]) for p in (ev.body, ev.kin)) for b in range(P.B)]
     assert gn.JACOBIAN_CHUNK < P.B
     calls = []
     # the chunks' sub-problems are new objects: count the body's calls through the class

@@ -879,6 +879,14 @@ def test_cost_tangent_steps_take_a_restorations_jacobian_rescaled_to_their_weigh
     mixed = cost_tangent_steps(P, x, s, jacobians=[None, given[1]])
     assert torch.equal(mixed[0], plain[0])
     torch.testing.assert_close(mixed[1], chord[1])
+    # the rows at x from the evaluation there (SolveResult.at_x) instead of one of its own:
+    # the same step to the bit, one variant's or both
+    from torchgait.gait.problem import take_evaluation
+    with torch.no_grad():
+        at = [take_evaluation(P.evaluate(x), [b]) for b in range(2)]
+    assert torch.equal(cost_tangent_steps(P, x, s, jacobians=given, evaluations=at), chord)
+    assert torch.equal(cost_tangent_steps(P, x, s, jacobians=given, evaluations=[None, at[1]]),
+                       chord)
     one = solve_batch_lm(P, x, replace(s, max_iter=1), keep_jacobians=True)
     assert one.jacobians is not None and len(one.jacobians) == 2
     lsq = _LSQ(P, s)
@@ -1159,3 +1167,43 @@ def test_outer_update_from_given_residuals_equals_the_evaluated_one(skel):
     assert float(v[0]) > 1 and a.status == ["running", "running", "max_iter"]
     assert int(a.outer[0]) == 1 and int(a.outer[1]) == 0
     assert not torch.equal(a.lam[0], st.lam[0]) and torch.equal(a.lam[1], st.lam[1])
+
+
+def test_lm_result_holds_the_evaluation_at_its_x_without_one_of_its_own(skel):
+    """solve_batch_lm's violations and cost come from the evaluations that reached each
+    variant's x (the start's or its last accepted trial's), not from one more evaluation:
+    they are what an evaluation at the result's x gives, to the bit, for a batch whose
+    variants stop at different iterations; keep_evaluations keeps each variant's evaluation
+    there (SolveResult.at_x), the same to the bit too."""
+    import importlib
+    from dataclasses import replace
+
+    from torchgait.gait.problem import take_evaluation
+    from torchgait.solve.gauss_newton import solve_batch_lm
+
+    P = small_problem(skel, slopes=(0.0, 0.15, 0.3))
+    x0 = initial_guess(P)
+    x0 = x0 + 0.02 * torch.randn(x0.shape, generator=torch.Generator().manual_seed(3),
+                                 dtype=x0.dtype)
+    gn = importlib.import_module("torchgait.solve.gauss_newton")
+    made, orig = [], gn._result
+    gn._result = lambda *a, **k: (made.append(k.get("at_x")), orig(*a, **k))[1]
+    try:
+        res = solve_batch_lm(P, x0, replace(SolverSettings(), max_iter=6, max_inner=3),
+                             keep_evaluations=True)
+    finally:
+        gn._result = orig
+    assert len(made) == 1 and made[0] is not None      # no evaluation of its own
+    assert res.iterations.tolist() != [0, 0, 0]
+    with torch.no_grad():
+        ev = P.evaluate(res.x)
+    assert torch.equal(res.cost, P.weighted_cost(ev)) and float(res.cost.min()) > 0
+    want = P.violations(ev)
+    assert all(torch.equal(res.violation[k], want[k]) for k in want)
+    assert len(res.at_x) == 3 and all(e.q.shape[0] == 1 for e in res.at_x)
+    for b in range(3):
+        mine = take_evaluation(ev, [b])
+        assert torch.equal(res.at_x[b].q, mine.q)
+        assert all(torch.equal(res.at_x[b].residuals[k], mine.residuals[k])
+                   for k in mine.residuals)
+    assert solve_batch_lm(P, x0, replace(SolverSettings(), max_iter=1)).at_x is None

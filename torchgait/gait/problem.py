@@ -178,6 +178,36 @@ def cat_variants(parts: list):
                           for f in fields(first)})
 
 
+def take_evaluation(ev: Evaluation, index) -> Evaluation:
+    """The Evaluation of the variants `index` (a list of ints or a long tensor) of ev: every
+    tensor field (those of its kin, body, residuals and cost too) indexed along its leading
+    batch dimension. The evaluation of a sub-problem at those variants' points gives the
+    same values, to the bit but for the reported trunk tilt, whose atan2 rounds by the
+    batch's size (the evaluation is pointwise per variant: tests/gait/test_problem.py)."""
+    return _map_evaluation(lambda ts: ts[0][index], [ev])
+
+
+def cat_evaluations(parts: list) -> Evaluation:
+    """Evaluations of a few variants each -> one of them all, in order."""
+    return _map_evaluation(torch.cat, parts)
+
+
+def _map_evaluation(fn, evs: list) -> Evaluation:
+    def one(vals):
+        v0 = vals[0]
+        if v0 is None:
+            return None
+        if isinstance(v0, torch.Tensor):
+            return fn(vals)
+        if isinstance(v0, dict):
+            return {k: one([v[k] for v in vals]) for k in v0}
+        if isinstance(v0, tuple):                   # BodyPieces (a NamedTuple)
+            return type(v0)(*(one(list(fs)) for fs in zip(*vals, strict=True)))
+        return type(v0)(**{f.name: one([getattr(v, f.name) for v in vals])
+                           for f in fields(v0)})    # Kinematics
+    return one(evs)
+
+
 def _lever_arms(skel: Skeleton) -> torch.Tensor:
     """(B, D) typical displacement [m] of each body's points per unit of each coordinate.
 

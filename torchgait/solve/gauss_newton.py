@@ -40,7 +40,7 @@ from dataclasses import replace
 import torch
 
 from .. import cache
-from ..gait.problem import COST_TERMS, cat_variants, take_variants
+from ..gait.problem import COST_TERMS, cat_evaluations, cat_variants, take_evaluation, take_variants
 from .coloring import greedy_coloring
 from .envelope import EnvelopePlan, envelope_cholesky, envelope_order, torch_cpu_routines
 from .jacobian import compressed_jacobian
@@ -398,11 +398,12 @@ class _LSQ:
         return self.residual_of(sub, sub.evaluate(x), lam, rho, clamp, raw, w)
 
     def trial(self, sub, x, lam, rho, clamp: bool = True, w=None):
-        """`residual`(..., raw=True) and the body there: (F (B, M), r (B, R), (BodyPieces,
-        Kinematics) of sub.evaluate(x)), which a Jacobian at x can take (`sparse_jacobian`)."""
+        """`residual`(..., raw=True) and the evaluation there: (F (B, M), r (B, R),
+        sub.evaluate(x)), whose body (`Evaluation.body`, `.kin`) a Jacobian at x can take
+        (`sparse_jacobian`'s primal) and whose violations and cost the solve's result can."""
         ev = sub.evaluate(x)
         F, r = self.residual_of(sub, ev, lam, rho, clamp, raw=True, w=w)
-        return F, r, (ev.body, ev.kin)
+        return F, r, ev
 
     def residual_of(self, sub, ev, lam, rho, clamp: bool = True, raw: bool = False, w=None):
         """`residual` from an Evaluation ev of sub."""
@@ -961,7 +962,8 @@ def gain_damping_update(mu: torch.Tensor, nu: torch.Tensor, run: torch.Tensor,
 
 
 def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
-                       lsq: _LSQ | None = None, jacobians: list | None = None) -> torch.Tensor:
+                       lsq: _LSQ | None = None, jacobians: list | None = None,
+                       evaluations: list | None = None) -> torch.Tensor:
     """(B, n) steps from x (B, n) that lower each variant's cost and hold its equality
     constraints' linearisation where it is: the descent phase's trial steps
     (api.solve_phases).
@@ -984,6 +986,9 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
     rescaled to this step's weights (the cost rows by sqrt(cost_scale / settings
     .cost_scale), the equalities by sqrt(descent_rho / rho)), with F_c at x from one
     evaluation, instead of a Jacobian at x. A variant without one gets its Jacobian at x.
+    evaluations: None, or per variant None or its evaluation at x (a one-variant Evaluation,
+    SolveResult.at_x of the feasibility solve that reached x): the rows at x of the
+    variants with a chord come from those instead of that evaluation, where each has one.
     """
     s = settings
     lsq = lsq or _LSQ(problem, s)
@@ -1005,7 +1010,13 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
                 F_g, J_g = lsq.sparse_jacobian(sub, x[gi], lam, rho[gi], clamp=False)
                 J_g = [lsq.ordered(_wide(J)) for J in J_g]
             else:
-                F_g = lsq.residual(sub, x[gi], lam, rho[gi], clamp=False)
+                evs = [None] * len(group) if evaluations is None else \
+                    [evaluations[b] for b in group]
+                if all(e is not None for e in evs):
+                    ev = evs[0] if len(evs) == 1 else cat_evaluations(evs)
+                    F_g = lsq.residual_of(sub, ev, lam, rho[gi], clamp=False)
+                else:
+                    F_g = lsq.residual(sub, x[gi], lam, rho[gi], clamp=False)
                 lsq.layout(sub, x[gi], lam, rho[gi])        # the factor's order (cached)
                 R = lsq.merit.tol.shape[0]
                 nc = F_g.shape[1] - R
@@ -1126,7 +1137,8 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
 
 def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = None,
                    progress=None, keep_jacobians: bool = False,
-                   jacobians: list | None = None, cost_cap=None) -> SolveResult:
+                   jacobians: list | None = None, cost_cap=None,
+                   keep_evaluations: bool = False) -> SolveResult:
     """AL / penalty continuation with a batched Levenberg-Marquardt inner solver.
 
     Same statuses and result as `solve_batch`; `max_inner` counts LM iterations per
@@ -1143,7 +1155,13 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     whose rows are weighted. cost_cap: None, or (B,) costs: a variant whose accepted step is not yet
     within every tolerance and whose weighted cost there (its cost rows' sum of squares
     times cost_scale) is above its cap stops there, `max_iter` (the descent's
-    restorations, SolverSettings.descent_restore_cap).
+    restorations, SolverSettings.descent_restore_cap). keep_evaluations: the result's
+    `at_x` holds each variant's evaluation at its x (a one-variant Evaluation), which the
+    descent's next tangent step takes for its rows at x (`cost_tangent_steps`).
+
+    The result's violations and cost come from the evaluations that reached each variant's
+    x (its start's, or its last accepted trial's), not from an evaluation of their own: the
+    evaluation is pointwise per variant, so they are the values an evaluation at x gives.
     """
     s = settings or SolverSettings()
     t_start = time.perf_counter()
@@ -1154,6 +1172,11 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     with torch.no_grad():
         ev0 = problem.evaluate(x)
         r0 = merit.residuals(ev0)
+        # each variant's violations and cost at its iterate, from the evaluation that
+        # reached it (this one, then its accepted trials'): the result's
+        vio_x, cost_x = problem.violations(ev0), problem.weighted_cost(ev0)
+    ev_x = ([ev0] if B == 1 else [take_evaluation(ev0, [b]) for b in range(B)]) \
+        if keep_evaluations else None
     viol = merit.normalized_violation(r0)
     st = _State.start(viol, r0.shape[1], s)
     # (B, R) each variant's normalised residuals at its iterate (from its accepted trials),
@@ -1316,13 +1339,13 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 if s.lm_reuse > 0:
                     # the unclamped rows too, for a chord step from this point; clamped
                     # as `residual` clamps them (an unclamped row times 0 or 1)
-                    Fut, rt, body_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii],
+                    Fut, rt, ev_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii],
                                                 clamp=not active_set,
                                                 w=Wi)
                     Fut = Fut.to(LINEAR_ALGEBRA_DTYPE)
                     Ft = Fut * (always | (Fut > 0)) if active_set else Fut
                 else:
-                    Ft, rt, body_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii],
+                    Ft, rt, ev_t = lsq.trial(sub, xt, lam_eff()[ii], st.rho[ii],
                                                w=Wi)
                     Ft = Ft.to(LINEAR_ALGEBRA_DTYPE)
             evals[ii] += todo.long()
@@ -1338,8 +1361,19 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 c_acc = torch.where(ok, (Ft[:, :n_c] ** 2).sum(-1), c_acc)
             step_small |= ok & (dx.abs().max(-1).values < 1e-12)
             accepted |= ok
-            for j in ok.nonzero().flatten().tolist():
-                at_x[idx[j]] = tuple(take_variants(p, [j]) for p in body_t)
+            took = ok.nonzero().flatten().tolist()
+            if took:
+                with torch.no_grad():
+                    vio_t, cost_t = sub.violations(ev_t), sub.weighted_cost(ev_t)
+            # (names of their own: this loop sits inside the trials' loop, whose b, k, v are
+            # taken)
+            for j in took:
+                at_x[idx[j]] = tuple(take_variants(p, [j]) for p in (ev_t.body, ev_t.kin))
+                for fam, vf in vio_t.items():
+                    vio_x[fam][idx[j]] = vf[j]
+                cost_x[idx[j]] = cost_t[j]
+                if ev_x is not None:
+                    ev_x[idx[j]] = ev_t if len(idx) == 1 else take_evaluation(ev_t, [j])
             # a chord step gets one trial at the damping it has: if it fails, the next
             # iteration forms a new Jacobian (the damping is the Jacobian's business)
             gave_up |= todo & chord & ~ok
@@ -1394,9 +1428,10 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
         log.append(entry)
         if progress is not None:
             progress(entry)
-    res = _result(problem, x, st, iters, evals, t_start, log)
+    res = _result(problem, x, st, iters, evals, t_start, log, at_x=(vio_x, cost_x))
     if keep_jacobians:
         res.jacobians = last_J
+    res.at_x = ev_x
     return res
 
 

@@ -333,6 +333,8 @@ class SolveResult:
     (J, rho, cost_scale): its last Jacobian, a sparse COO (M, n) in the LM factor's column
     order (`gauss_newton._LSQ.ordered`), with the weight rho and the cost_scale its rows
     were formed with, for the descent's next tangent step (`cost_tangent_steps`).
+    at_x: None, or (the LM solver with keep_evaluations) per variant its evaluation at x, a
+    one-variant gait.problem.Evaluation, for the same step's rows at x.
     """
 
     x: torch.Tensor
@@ -346,6 +348,7 @@ class SolveResult:
     wall_time: float
     log: list = field(default_factory=list)
     jacobians: list | None = None
+    at_x: list | None = None
 
 
 class _Merit:
@@ -551,11 +554,17 @@ class _State:
                 "evaluations": int(evals.max())}
 
 
-def _result(problem, x, st: _State, iters, evals, t_start, log) -> SolveResult:
-    with torch.no_grad():
-        ev = problem.evaluate(x)
-        vio = problem.violations(ev)
-        cost = problem.weighted_cost(ev)
+def _result(problem, x, st: _State, iters, evals, t_start, log, at_x=None) -> SolveResult:
+    """The SolveResult at x; at_x: None, or (violations, cost) at x as problem.violations and
+    problem.weighted_cost give them (from the evaluations that reached x), else from an
+    evaluation here."""
+    if at_x is not None:
+        vio, cost = at_x
+    else:
+        with torch.no_grad():
+            ev = problem.evaluate(x)
+            vio = problem.violations(ev)
+            cost = problem.weighted_cost(ev)
     return SolveResult(x, st.status, iters, evals, st.outer, st.rho, vio, cost,
                        time.perf_counter() - t_start, log)
 
