@@ -588,6 +588,13 @@ def test_kinematics_partials_equal_forward_mode_autograd_along_every_coordinate(
     # a derivative that is not zero somewhere is reported (the test is not vacuous)
     assert all(getattr(parts[0], n) is not None for n in parts[0]._fields)
     assert parts[1].point_vel is not None and parts[2].com_acc is not None
+    # frames=: the origins of those frames only, in the order given, the same to the bit
+    some = kinematics_partials(sk, kin, frames=[D - 1, 0, D // 2])
+    assert torch.equal(some[0].frame_pos, parts[0].frame_pos[:, :, :, [D - 1, 0, D // 2]])
+    for a, b in zip(some, parts, strict=True):
+        for name in ("point_pos", "point_vel", "com_pos", "com_acc"):
+            u, v = getattr(a, name), getattr(b, name)
+            assert (u is None and v is None) or torch.equal(u, v), name
 
 
 def test_kinematics_jvp_needs_a_tangent(skel):

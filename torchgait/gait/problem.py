@@ -436,10 +436,11 @@ class GaitProblem:
                           w.tangential, w.normal)
         return (body, kin) if full else body
 
-    def trunk_top(self, frame_pos: torch.Tensor) -> torch.Tensor:
+    def trunk_top(self, frame_pos: torch.Tensor, frames: list | None = None) -> torch.Tensor:
         """x_sp3 of Eq. 27 from frame origins (..., F, 3) -> (..., 3): the thorax frame's
-        origin, or the mean of the frames that settings.utp_top names."""
-        f = self.sp3_frames
+        origin, or the mean of the frames that settings.utp_top names. frames: None (frame_pos
+        holds every DOF frame), or the frames frame_pos holds, in its order."""
+        f = self.sp3_frames if frames is None else [frames.index(i) for i in self.sp3_frames]
         return frame_pos[..., f[0], :] if len(f) == 1 else frame_pos[..., f, :].mean(-2)
 
     def body_jvp(self, q, qd, qdd, *tangents):
@@ -466,11 +467,15 @@ class GaitProblem:
         that kind.
         """
         body, kin = self.body(q, qd, qdd, full=True) if primal is None else primal
-        return body, [self._body_tangent(kin, tk) for tk in kinematics_partials(self.skel, kin)]
+        # of the frames' origins the body reads the trunk line's ends only
+        frames = sorted({self.pelvis_frame, *self.sp3_frames})
+        return body, [self._body_tangent(kin, tk, frames)
+                      for tk in kinematics_partials(self.skel, kin, frames=frames)]
 
-    def _body_tangent(self, kin: Kinematics, tk) -> BodyPieces:
+    def _body_tangent(self, kin: Kinematics, tk, frames: list | None = None) -> BodyPieces:
         """The BodyPieces tangent from the kinematics' tangent tk (K leading; a Kinematics or
-        Partials, None for zero fields)."""
+        Partials, None for zero fields); frames: None (tk.frame_pos holds every frame), or
+        the frames tk.frame_pos holds, in its order."""
         s = self.settings
         acc = kin.com_acc if s.inertia_scale == 1.0 else s.inertia_scale * kin.com_acc
         m = self.skel.segment_mass[:, None, :, None]
@@ -482,8 +487,9 @@ class GaitProblem:
             t_com = pelvis = sp3 = None
         else:
             t_com = (m * tk.com_pos).sum(3) / m.sum(2)
-            pelvis = tk.frame_pos[:, :, :, self.pelvis_frame]
-            sp3 = self.trunk_top(tk.frame_pos)
+            pelvis = tk.frame_pos[:, :, :, self.pelvis_frame if frames is None
+                                  else frames.index(self.pelvis_frame)]
+            sp3 = self.trunk_top(tk.frame_pos, frames)
         return BodyPieces(tk.point_pos, tk.point_vel, pelvis, sp3, t_com, tw.zmp,
                           tw.yaw, tw.tangential, tw.normal)
 

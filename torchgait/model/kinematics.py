@@ -387,7 +387,8 @@ def _ancestors(skel: Skeleton, device) -> torch.Tensor:
     return A
 
 
-def kinematics_partials(skel: Skeleton, kin: Kinematics) -> tuple[Partials, Partials, Partials]:
+def kinematics_partials(skel: Skeleton, kin: Kinematics, frames=None
+                        ) -> tuple[Partials, Partials, Partials]:
     """The kinematics' derivatives by every coordinate q_j, qd_j and qdd_j in closed form.
 
     What `kinematics_jvp` gives along the D unit tangents of q, of qd and of qdd, without
@@ -405,9 +406,16 @@ def kinematics_partials(skel: Skeleton, kin: Kinematics) -> tuple[Partials, Part
         J' = a' x r + a x r',   J'' = a'' x r + 2 a' x r' + a x r''   (revolute),
         J' = a',  J'' = a''                                            (prismatic).
 
+    Each J is formed at the (DOF, point) pairs where the DOF lies on the chain above the
+    point's frame only (on the paper's body 30 % of the frames' pairs, 40 % of the foot
+    points', 36 % of the COMs'), and is zero at the others.
+
     Args:
         skel: the Skeleton of `kin`.
         kin: forward_kinematics(skel, q, qd, qdd), (B, T) instants.
+        frames: None, or the DOF frames (a list or a long tensor of F indices) whose origins'
+            derivatives frame_pos holds, in that order, (D, B, T, F, 3): those a caller
+            reads (the trunk line's ends, say). None: every frame, (D, B, T, D, 3).
     Returns:
         Partials by q, by qd and by qdd (Partials: which fields are None).
     """
@@ -430,21 +438,37 @@ def kinematics_partials(skel: Skeleton, kin: Kinematics) -> tuple[Partials, Part
     p, v, acc = lead(kin.frame_pos), lead(kin.frame_vel), lead(kin.frame_acc)
     cross = lambda x, y: torch.linalg.cross(x.expand_as(y), y, dim=-1)  # noqa: E731
 
-    def carried(frames, x, xd=None, xdd=None, order=0):
-        # J (and J', J'') at points x (B, T, X, 3) carried by DOF frames (X,), as (D, B, T, X, 3)
-        mask = A.index_select(0, frames.to(dev)).t().to(opts["dtype"])[:, None, None, :, None]
-        r = x[None] - p
-        out = [(rm * cross(a, r) + pm * a) * mask]
-        if order >= 1:
-            rd = xd[None] - v
-            out.append((rm * (cross(a1, r) + cross(a, rd)) + pm * a1) * mask)
-        if order >= 2:
-            rdd = xdd[None] - acc
-            out.append((rm * (cross(a2, r) + 2 * cross(a1, rd) + cross(a, rdd)) + pm * a2) * mask)
-        return out
+    D = axis.shape[0]
 
-    frames = torch.arange(kin.frame_pos.shape[2], device=dev)
-    (J_f,) = carried(frames, kin.frame_pos)
+    def carried(owner, x, xd=None, xdd=None, order=0):
+        # J (and J', J'') at points x (B, T, X, 3) carried by DOF frames owner (X,), as
+        # (D, B, T, X, 3): at the pairs (DOF d, point i) with d above i's frame, zero elsewhere
+        di, xi = A.index_select(0, owner.to(dev)).t().nonzero(as_tuple=True)   # (P,) each
+        pick = lambda t: t.index_select(0, di)[:, :, :, 0]  # noqa: E731  (D, B, T, 1, 3) -> (P, B, T, 3)
+        at = lambda t: t.index_select(2, xi).movedim(2, 0)  # noqa: E731  (B, T, X, 3) -> (P, B, T, 3)
+        rp, pp = rm[di, ..., 0], pm[di, ..., 0]                              # (P, 1, 1, 1)
+        ap = pick(a)
+        r = at(x) - pick(p)
+        out = [rp * cross(ap, r) + pp * ap]
+        if order >= 1:
+            a1p = pick(a1)
+            rd = at(xd) - pick(v)
+            out.append(rp * (cross(a1p, r) + cross(ap, rd)) + pp * a1p)
+        if order >= 2:
+            a2p = pick(a2)
+            rdd = at(xdd) - pick(acc)
+            out.append(rp * (cross(a2p, r) + 2 * cross(a1p, rd) + cross(ap, rdd)) + pp * a2p)
+        B, T, X = x.shape[:3]
+        dense = []
+        for o in out:
+            full = o.new_zeros(D, B, T, X, 3)
+            full[di, :, :, xi] = o
+            dense.append(full)
+        return dense
+
+    frames = torch.arange(kin.frame_pos.shape[2], device=dev) if frames is None else \
+        torch.as_tensor(frames, dtype=torch.long, device=dev)
+    (J_f,) = carried(frames, kin.frame_pos.index_select(2, frames))
     J_p, Jd_p = carried(skel.point_frame, kin.point_pos, kin.point_vel, order=1)
     J_c, Jd_c, Jdd_c = carried(skel.segment_frame, kin.com_pos, kin.com_vel, kin.com_acc, order=2)
     by_q = Partials(J_f, J_p, Jd_p, J_c, Jdd_c)
