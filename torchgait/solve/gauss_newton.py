@@ -593,27 +593,33 @@ class _LSQ:
         return torch.cat(F), Js
 
     def _entry_layout(self, widths: tuple) -> tuple:
-        """For raw blocks of these row counts: per block (lo, hi, start), its rows
-        [start, start + width) and its entries lo:hi of the pattern's row-major layout; con
-        (nnz_c,), the constraint rows' entries, and rc (nnz_c,) their constraint rows.
-        Cached per widths."""
+        """For raw blocks of these row counts: per block (colour, row), the colour and the
+        row within the block of each of its entries of the pattern's row-major layout (a
+        block's entries are contiguous in it, the blocks in order); con (nnz_c,), the
+        constraint rows' entries, and rc (nnz_c,) their constraint rows. Cached per widths."""
         if widths not in self._layouts:
-            r = self.nz_rows
+            r, c = self.nz_rows, self.nz_cols
             starts = [sum(widths[:i]) for i in range(len(widths) + 1)]
             bounds = torch.searchsorted(r, torch.tensor(starts, device=r.device)).tolist()
-            spans = [(bounds[i], bounds[i + 1], starts[i]) for i in range(len(widths))]
+            entries = [(self.colors[c[bounds[i]:bounds[i + 1]]],
+                        r[bounds[i]:bounds[i + 1]] - starts[i]) for i in range(len(widths))]
             con = (r >= widths[0]).nonzero().flatten()
-            self._layouts[widths] = (spans, con, r[con] - widths[0])
+            self._layouts[widths] = (entries, con, r[con] - widths[0])
         return self._layouts[widths]
 
     def _sparse_chunk(self, sub, x, lam, rho, clamp: bool, primal=None, w=None):
         blocks, Jb = self._compressed_raw(sub, x, lam, rho, primal)
         F, _, keep = self.rows_from_raw(torch.cat(blocks, 1), lam, rho, clamp, w)
         r, c = self.nz_rows, self.nz_cols
-        spans, con, rc = self._entry_layout(tuple(b.shape[1] for b in blocks))
-        # the pattern's entries block by block, (nnz, B)
-        vals = torch.cat([J[self.colors[c[lo:hi]], :, r[lo:hi] - start]
-                          for J, (lo, hi, start) in zip(Jb, spans, strict=True)])
+        entries, con, rc = self._entry_layout(tuple(b.shape[1] for b in blocks))
+        # the pattern's entries block by block, (nnz, B): J[colour, :, row] of each block
+        # (K, B, M_i), as flat offsets into it (torch.take: a quarter of advanced indexing's
+        # time, the same values)
+        B = x.shape[0]
+        vals = torch.cat([
+            torch.take(J.contiguous(), (k * (B * J.shape[2]) + m)[:, None]
+                       + (torch.arange(B, device=m.device) * J.shape[2])[None, :])
+            for J, (k, m) in zip(Jb, entries, strict=True)])
         # the constraint rows' entries scaled by the operations the forward mode through
         # `residual_of` makes per entry (so the same bits)
         v = (vals[con] / self.merit.tol[rc][:, None]) * rho.sqrt()[None, :]
