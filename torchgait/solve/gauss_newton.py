@@ -664,16 +664,21 @@ class _LSQ:
         torch.sparse.mm; J^T W F from torch.sparse.mm either way."""
         ij, v = Js.indices(), Js.values()
         keep = w[ij[0]] != 0
-        idx = ij[:, keep]
-        vals = v[keep]
+        # the kept entries by index_select of their positions: what boolean indexing
+        # gives, in 0.86 of the call's time (level walk, one thread)
+        sel = keep.nonzero().squeeze(1)
+        idx = ij.index_select(1, sel)
+        vals = v.index_select(0, sel)
         JtJ = normal_matrix(idx, vals, w, Js.shape)       # None: torch's product below
         if order is None:
             Jt = torch.sparse_coo_tensor(idx, vals, Js.shape, check_invariants=False,
                                          is_coalesced=True).t().coalesce()
         else:
-            o = order[keep[order]]
-            Jt = torch.sparse_coo_tensor(ij[[1, 0]][:, o], v[o], (Js.shape[1], Js.shape[0]),
-                                         check_invariants=False, is_coalesced=True)
+            o = order.index_select(0, keep.index_select(0, order).nonzero().squeeze(1))
+            Jt = torch.sparse_coo_tensor(
+                torch.stack([ij[1].index_select(0, o), ij[0].index_select(0, o)]),
+                v.index_select(0, o), (Js.shape[1], Js.shape[0]), check_invariants=False,
+                is_coalesced=True)
         # (CSR @ CSR of torch 2.13 on the CPU is up to 0.7 of this time, the same bits, but
         # leaks its result's memory, about 2.5 MB a call on the level walk's J: a B = 64
         # sweep's workers reached 11 GB each)
