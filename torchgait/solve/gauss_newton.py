@@ -1220,7 +1220,9 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
     # Kinematics of one variant), for its next Jacobian (the kinematics and the dynamics
     # there, 7 of a Jacobian's 50 ms on the level walk); None where there is none yet
     # (the first from the start's evaluation)
-    at_x: list = [tuple(take_variants(p, [b]) for p in (ev0.body, ev0.kin)) for b in range(B)]
+    # (the body and kinematics of ev_x's evaluations, where those are kept)
+    at_x: list = [(e.body, e.kin) for e in ev_x] if ev_x is not None else \
+        [tuple(take_variants(p, [b]) for p in (ev0.body, ev0.kin)) for b in range(B)]
     last_J: list = [None] * B       # keep_jacobians: (J, rho, cost_scale) per variant
     # a given Jacobian (formed at a nearby point): each such variant's first iteration takes
     # it, rescaled to this solve's row weights, at the rows of x0, for the Jacobian at x0
@@ -1379,12 +1381,14 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
             # (names of their own: this loop sits inside the trials' loop, whose b, k, v are
             # taken)
             for j in took:
-                at_x[idx[j]] = tuple(take_variants(p, [j]) for p in (ev_t.body, ev_t.kin))
                 for fam, vf in vio_t.items():
                     vio_x[fam][idx[j]] = vf[j]
                 cost_x[idx[j]] = cost_t[j]
                 if ev_x is not None:
-                    ev_x[idx[j]] = ev_t if len(idx) == 1 else take_evaluation(ev_t, [j])
+                    e = ev_t if len(idx) == 1 else take_evaluation(ev_t, [j])
+                    ev_x[idx[j]], at_x[idx[j]] = e, (e.body, e.kin)
+                else:
+                    at_x[idx[j]] = tuple(take_variants(p, [j]) for p in (ev_t.body, ev_t.kin))
             # a chord step gets one trial at the damping it has: if it fails, the next
             # iteration forms a new Jacobian (the damping is the Jacobian's business)
             gave_up |= todo & chord & ~ok
