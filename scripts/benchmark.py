@@ -16,9 +16,12 @@ torchgait's own check: converged = every family's max violation at the samples <
 tolerance. Peer per-gait time at B is extrapolated from the variants it ran (sequential
 solves scale linearly), and the table says so.
 
-Writes the markdown report (--out, a file name, checked before any solve) and the raw
+Writes the markdown report (--out, a file name, checked before any solve), the raw
 numbers beside it (.json; rewritten after every case with "complete": false, so an
-interrupted run keeps what it measured). Medians of --repeats; the machine is noisy.
+interrupted run keeps what it measured) and a figure beside both (.png: time per gait
+against B with the peers and the goals, and the largest sweep's variants on their grid).
+--render RUN.json writes the report and the figure again from a finished run's numbers,
+solving nothing. Medians of --repeats; the machine is noisy.
 --throughput adds the building blocks (one merit + gradient, one coloured Jacobian) per B.
 """
 
@@ -292,6 +295,147 @@ def throughput(variants, dtype, device, repeat, with_jacobian):
 
 
 # ----------------------------------------------------------------------------- report
+_GOAL_LEVEL_S = 10.0       # the issue's goals: the level walk alone in <= 10 s,
+_GOAL_B64_S = 60.0         # and B = 64 variants in <= 60 s
+
+
+def _sweep_axes(names: list[str]) -> dict | None:
+    """{axis: [value per variant]} from sweep variant names (`<name>__slope0.1_stature1.7`),
+    or None where a name does not follow that pattern (the tiny problem's, say)."""
+    out: dict[str, list[float]] = {}
+    for nm in names:
+        if "__" not in nm:
+            return None
+        for tok in nm.split("__", 1)[1].split("_"):
+            i = next((j for j, ch in enumerate(tok) if ch.isdigit() or ch in "-."), len(tok))
+            try:
+                out.setdefault(tok[:i], []).append(float(tok[i:]))
+            except ValueError:
+                return None
+    return out if out and all(len(v) == len(names) for v in out.values()) else None
+
+
+def write_figure(path: Path, info: dict, rows: list[dict], peers: dict) -> Path | None:
+    """The run as a picture (PNG at `path`): time per gait against B for each dtype, the
+    level walk, the peers' sequential time per gait and the goals (left); the largest
+    float64 sweep batch's variants on their grid of slopes x statures, coloured by cost,
+    with their iterations written in and the unconverged ones outlined (right). Returns
+    the path, or None where there is no row to draw."""
+    sweep = [r for r in rows if r["problem"] == "sweep"]
+    level = [r for r in rows if r["problem"] == "level"]
+    if not rows:
+        return None
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import LogNorm
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
+    from matplotlib.ticker import FuncFormatter
+
+    big = max((r for r in sweep if r["dtype"] == "float64"), key=lambda r: r["B"], default=None)
+    fig = Figure(figsize=(11.5, 4.6), dpi=120, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax, grid = fig.subplots(1, 2, width_ratios=[1.15, 1])
+    styles = {"float64": dict(color="C0", marker="o", ls="-"),
+              "float32": dict(color="C2", marker="s", ls="--")}
+    for dn in sorted({r["dtype"] for r in sweep}, key=lambda d: d != "float64"):
+        rs = sorted((r for r in sweep if r["dtype"] == dn), key=lambda r: r["B"])
+        st = styles.get(dn, dict(marker="^", ls=":"))
+        ax.plot([r["B"] for r in rs], [r["per_gait_s"] for r in rs], lw=1.8, ms=6,
+                label=f"torchgait sweep, {dn}", **st)
+        for r in rs:
+            if r["converged"] < r["B"]:
+                ax.annotate(f"{r['converged']}/{r['B']} conv.", (r["B"], r["per_gait_s"]),
+                            textcoords="offset points", xytext=(4, 6), fontsize=8,
+                            color="C3")
+    for r in level:
+        st = styles.get(r["dtype"], {})
+        ax.plot([1], [r["per_gait_s"]], marker="*", ms=13, ls="none",
+                color=st.get("color", "C1"), mec="k", mew=0.6,
+                label=f"level walk alone, {r['dtype']}: {r['per_gait_s']:.1f} s")
+    for name, p in peers.items():
+        runs = [x for x in p.get("runs", []) if not x["message"].startswith("not run")]
+        if not runs:
+            continue
+        pg = peer_per_gait(runs, info.get("peer_cold_share"))
+        ax.axhline(pg, color="C1", ls=":", lw=1.6,
+                   label=f"{name}, one gait after another: {pg:.1f} s per gait")
+        if big is not None:
+            ratio = pg / big["per_gait_s"]
+            ax.annotate("", xy=(big["B"], big["per_gait_s"]), xytext=(big["B"], pg),
+                        arrowprops=dict(arrowstyle="<->", color="C1", lw=1.0))
+            ax.text(big["B"] * 0.93, math.sqrt(pg * big["per_gait_s"]),
+                    f"{ratio:.1f}x\nper gait", ha="right", va="center", fontsize=9,
+                    color="C1")
+    if level:
+        ax.plot([1], [_GOAL_LEVEL_S], marker="_", ms=22, mew=2.2, ls="none", color="C3",
+                label=f"goal: level walk <= {_GOAL_LEVEL_S:g} s")
+    if any(r["B"] == 64 for r in sweep):
+        ax.plot([64], [_GOAL_B64_S / 64], marker="_", ms=22, mew=2.2, ls="none", color="C3",
+                alpha=0.55, label=f"goal: B = 64 in <= {_GOAL_B64_S:g} s")
+    Bs = sorted({r["B"] for r in rows})
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xticks(Bs, [str(b) for b in Bs])
+    plain = FuncFormatter(lambda v, _: f"{v:g}")
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(FuncFormatter(
+        lambda v, _: f"{v:g}" if f"{v:g}"[0] in "25" else ""))
+    ax.set_xlabel("variants solved at once, B")
+    ax.set_ylabel("wall time per gait [s]")
+    ax.set_title("time per gait (median of the repeats)", fontsize=11)
+    ax.legend(loc="lower left", fontsize=8)
+    ax.grid(True, which="major", alpha=0.3)
+    # right: the largest float64 sweep's variants on their grid
+    axes = None if big is None else _sweep_axes(big.get("variants", []))
+    if big is None or axes is None or len(axes) != 2 or not big.get("costs"):
+        grid.set_axis_off()
+        grid.text(0.5, 0.5, "no sweep of slopes x statures in this run", ha="center",
+                  va="center", transform=grid.transAxes)
+    else:
+        (xa, xv), (ya, yv) = list(axes.items())
+        xs, ys = sorted(set(xv)), sorted(set(yv))
+        C = np.full((len(ys), len(xs)), np.nan)
+        pos = [c for c in big["costs"] if c > 0]
+        floor = min(pos) / 10 if pos else 1e-16    # a zero cost drawn a decade below the rest
+        for i, (a, b) in enumerate(zip(xv, yv, strict=True)):
+            C[ys.index(b), xs.index(a)] = max(big["costs"][i], floor)
+        im = grid.imshow(C, origin="lower", aspect="auto", cmap="viridis",
+                         norm=LogNorm(vmin=np.nanmin(C), vmax=max(np.nanmax(C),
+                                                                  np.nanmin(C) * 10)))
+        its = big.get("iterations") or [None] * len(xv)
+        status = big.get("status") or ["converged"] * len(xv)
+        for i, (a, b) in enumerate(zip(xv, yv, strict=True)):
+            cx, cy = xs.index(a), ys.index(b)
+            if its[i] is not None:
+                grid.text(cx, cy, str(its[i]), ha="center", va="center", fontsize=7.5,
+                          color="w" if C[cy, cx] < np.sqrt(np.nanmin(C) * np.nanmax(C))
+                          else "k")
+            if status[i] != "converged":
+                grid.add_patch(Rectangle((cx - 0.5, cy - 0.5), 1, 1, fill=False, ec="C3",
+                                         lw=2.0))
+        grid.set_xticks(range(len(xs)), [f"{v:.3g}" for v in xs], rotation=45)
+        grid.set_yticks(range(len(ys)), [f"{v:.3g}" for v in ys])
+        grid.set_xlabel(xa)
+        grid.set_ylabel(ya)
+        fig.colorbar(im, ax=grid, label="cost (UTP, the paper's scale)")
+        chained = f", along chains of {info['continuation']}" if info.get("continuation") \
+            else ""
+        grid.set_title(f"B = {big['B']}, float64{chained}: {big['converged']}/{big['B']} "
+                       f"converged in {big['wall_s']:.0f} s\n(number: LM iterations; red "
+                       "outline: not converged)", fontsize=10)
+    fig.suptitle(f"torchgait on {info.get('cpu', '?')} ({info.get('cpu_count', '?')} CPUs), "
+                 f"torch {info.get('torch', '?')}, {info.get('device', '?')}", fontsize=11)
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
 def _median_row(runs: list[dict]) -> dict:
     keys = [k for k, v in runs[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
     row = {k: statistics.median(r[k] for r in runs) for k in keys}
@@ -322,7 +466,10 @@ def _fmt(v, spec=".3g"):
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
-def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list[dict]):
+def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list[dict],
+                 fig: Path | None = None):
+    """The markdown report at `out`; fig: the run's figure (`write_figure`), linked from it
+    by its file name (so it belongs beside `out`), or None."""
     # BENCHMARKS.md: the hand-written summary (where the goals stand, what changed) first,
     # then this run, then the hand-written notes (docs/benchmark_summary.md and _notes.md)
     summary = ROOT / "docs" / "benchmark_summary.md"
@@ -376,6 +523,11 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
             f"solver.lm_damping_run = {info['lm_damping_run']:g}"
             + (" (Nielsen's update)" if info["lm_damping_run"] == 1 else "") + "."
             if info.get("lm_damping_run") is not None else ""), "",
+         *([f"![time per gait against B, and the largest sweep's variants]({fig.name})", "",
+            f"`{fig.name}`, beside this file: time per gait against B, with the level walk, "
+            "the peers and the goals (left); the largest float64 sweep batch's variants on "
+            "their grid, coloured by cost, with their iterations (right).", ""]
+           if fig is not None else []),
          "## torchgait, batched", "",
          "| problem | dtype | B | wall (s) | per gait (s) | iterations (median / max) | "
          "evaluations (median / max) | worst viol. (median / max) | conv. | cost | peak MiB "
@@ -518,6 +670,25 @@ def _csv(kind):
     return lambda s: [kind(x) for x in s.split(",") if x]
 
 
+def _render(ap, src: Path, out: Path) -> int:
+    """--render: the report and figure of a finished run, from its raw numbers."""
+    try:
+        data = json.loads(src.read_text())
+    except OSError as e:
+        ap.error(f"--render {str(src)!r}: cannot read it ({e.strerror})")
+    except json.JSONDecodeError as e:
+        ap.error(f"--render {str(src)!r}: not JSON ({e.msg}, line {e.lineno})")
+    missing = [k for k in ("info", "rows", "peers") if k not in data]
+    if not data.get("complete") or missing:
+        ap.error(f"--render {str(src)!r}: not a finished run's raw numbers ("
+                 + (f"no {', '.join(missing)}" if missing else '"complete" is not true')
+                 + "; an interrupted run keeps only its rows)")
+    fig = write_figure(out.with_suffix(".png"), data["info"], data["rows"], data["peers"])
+    write_report(out, data["info"], data["rows"], data["peers"], data.get("throughput", []), fig)
+    print(f"wrote {out}" + (f" and {fig}" if fig else "") + f" from {src}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=_csv(int), default=[1, 4, 16, 64])
@@ -563,6 +734,9 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(ROOT / "configs" / "level.yaml"))
     ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
+    ap.add_argument("--render", metavar="RUN.json", default=None,
+                    help="solve nothing: write --out's report and figure from the raw numbers "
+                         "of a finished run (its .json)")
     args = ap.parse_args(argv)
     from torchgait.malloc import tune_malloc
 
@@ -578,6 +752,8 @@ def main(argv=None) -> int:
     if raw == out:
         ap.error(f"--out {args.out!r} ends in .json, the name of the raw numbers beside the "
                  f"report: give the report's file name (e.g. {str(out.with_suffix('.md'))!r})")
+    if args.render is not None:
+        return _render(ap, Path(args.render), out)
     if args.continuation and args.tiny:
         ap.error("--continuation with --tiny: the tiny problem's variants are not a sweep of "
                  "slopes and statures")
@@ -694,8 +870,9 @@ def main(argv=None) -> int:
                 if device.type == "cpu" else [])
     raw.write_text(json.dumps(dict(complete=True, info=info, rows=rows, peers=peers,
                                    throughput=thr), indent=2, default=str) + "\n")
-    write_report(out, info, rows, peers, thr)
-    print(f"wrote {out} and {raw}")
+    fig = write_figure(out.with_suffix(".png"), info, rows, peers)
+    write_report(out, info, rows, peers, thr, fig)
+    print(f"wrote {out}, {raw}" + (f" and {fig}" if fig else ""))
     return 0
 
 

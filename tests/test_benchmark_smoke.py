@@ -67,6 +67,61 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     assert full.index(summary) < full.index("## The run this file was written by") \
         < full.index("| sweep | float64 | 2 |") < full.index(notes)
     assert summary not in text and notes not in text
+    # the figure beside the report, linked from it
+    png = out.with_suffix(".png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "![time per gait against B" in text and "(BENCH.png)" in text
+    # --render writes the same report (and a figure) again from the raw numbers alone
+    again = tmp_path / "RENDERED.md"
+    assert bench.main(["--render", str(out.with_suffix(".json")), "--out", str(again)]) == 0
+    assert again.read_text() == text.replace("BENCH.png", "RENDERED.png")
+    assert again.with_suffix(".png").read_bytes()[:8] == png.read_bytes()[:8]
+
+
+def test_render_refuses_what_is_not_a_finished_run(bench, tmp_path, capsys):
+    cut = tmp_path / "cut.json"
+    cut.write_text(json.dumps({"complete": False, "rows": []}))
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    for src, why in ((cut, "not a finished run's raw numbers (no info, peers"),
+                     (bad, "not JSON"), (tmp_path / "none.json", "cannot read it")):
+        with pytest.raises(SystemExit) as e:
+            bench.main(["--render", str(src), "--out", str(tmp_path / "R.md")])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert f"--render {str(src)!r}" in err and why in err
+    assert not (tmp_path / "R.md").exists() and not (tmp_path / "R.png").exists()
+
+
+def test_sweep_axes_come_from_the_variant_names(bench):
+    names = ["sweep__slope0_stature1.55", "sweep__slope0.021429_stature1.55",
+             "sweep__slope-0.1_stature1.7"]
+    assert bench._sweep_axes(names) == {"slope": [0.0, 0.021429, -0.1],
+                                        "stature": [1.55, 1.55, 1.7]}
+    assert bench._sweep_axes(["level"]) is None                 # not a sweep's name
+    assert bench._sweep_axes(["s__slope0_stature1", "s__slope1"]) is None   # ragged
+    assert bench._sweep_axes(["s__slopex"]) is None                          # no value
+
+
+def test_figure_draws_a_grid_with_an_unconverged_variant(bench, tmp_path):
+    from matplotlib.image import imread
+
+    names = [f"s__slope{a}_stature{h}" for a in (0.0, 0.1) for h in (1.6, 1.8)]
+    row = dict(problem="sweep", dtype="float64", B=4, wall_s=8.0, per_gait_s=2.0,
+               converged=3, variants=names, costs=[1e-7, 2e-8, 3e-6, 0.0],
+               iterations=[20, 30, 40, 300],
+               status=["converged"] * 3 + ["max_iter"])
+    level = dict(row, problem="level", B=1, per_gait_s=7.0, converged=1)
+    peers = {"ipopt": {"runs": [dict(wall_s=20.0, message="ok", started_from="initial guess")]},
+             "slsqp": {"runs": [dict(wall_s=0.1, message="not run: too many equalities")]},
+             "absent": {"missing": "not installed"}}
+    info = dict(cpu="test CPU", cpu_count=2, torch="x", device="cpu", continuation="slope")
+    path = bench.write_figure(tmp_path / "F.png", info, [level, row], peers)
+    assert path == tmp_path / "F.png"
+    h, w, _ = imread(path).shape
+    assert (w, h) == (1380, 552)                # 11.5 x 4.6 in at 120 dpi
+    assert bench.write_figure(tmp_path / "G.png", info, [], peers) is None
+    assert not (tmp_path / "G.png").exists()
 
 
 def test_sweep_grid_has_b_variants(bench):
