@@ -204,7 +204,7 @@ def test_descent_restore_chord_hands_each_restoration_its_steps_jacobian(monkeyp
     """solver.descent_restore_chord: each descent restoration gets the Jacobian that its
     cycle's tangent step took (None for a variant's first cycle, which forms its own; after
     a kept cycle the last Jacobian of the restoration that reached the motion), and the
-    variant ends `converged`; off (the default) no restoration gets one."""
+    variant ends `converged` (the default); off, no restoration gets one."""
     import importlib
 
     from torchgait.api import solve_phases
@@ -230,7 +230,8 @@ def test_descent_restore_chord_hands_each_restoration_its_steps_jacobian(monkeyp
 
     monkeypatch.setattr(gn, "solve_batch_lm", restorations)
     monkeypatch.setattr(gn, "cost_tangent_steps", steps)
-    on = solve_phases(P, x0, SolverSettings(descent_cycles=3, descent_restore_chord=True))
+    assert SolverSettings().descent_restore_chord is True
+    on = solve_phases(P, x0, SolverSettings(descent_cycles=3))
     assert len(calls) >= 2 and on.status == ["converged"]
     assert calls[0][0] == [None]                # the first cycle's step formed its own
     # a later restoration gets the Jacobian its step took: the one kept by a restoration
@@ -241,7 +242,7 @@ def test_descent_restore_chord_hands_each_restoration_its_steps_jacobian(monkeyp
     for J in later:
         assert J is None or (id(J) in kept and id(J) in stepped)
     calls.clear()
-    solve_phases(P, x0, SolverSettings(descent_cycles=3))
+    solve_phases(P, x0, SolverSettings(descent_cycles=3, descent_restore_chord=False))
     assert calls and all(g is None for g, _ in calls)
 
 

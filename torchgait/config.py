@@ -267,7 +267,7 @@ class SolverSection:
     descent_mu: float = 1.0e-6
     descent_restore_iter: int = 60
     descent_restore_cost_scale: float = 1.0
-    descent_restore_chord: bool = False
+    descent_restore_chord: bool = True
     descent_restore_mu: float = 1.0e-3
     descent_restore_cap: float = 1.0
     descent_target: float = 0.0

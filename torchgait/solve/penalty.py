@@ -177,10 +177,13 @@ class SolverSettings:
         trials and damping as usual; later iterations form their own
         (`solve_batch_lm`'s jacobians). A feasibility solve that
         ends after that one iteration forms no Jacobian, and hands the same one on to the
-        next cycle. With the LM inner solver only. Off by default: at B = 64 along chains
-        of slopes it took a fifth fewer evaluations (median 35 against 45 per variant) in
-        1824 against 1788 variant-iterations, and 1.02 of the time, at costs 0.86 of the
-        default's in geometric mean (docs/benchmark_notes.md).
+        next cycle. With the LM inner solver only. On by default: at B = 64 along chains
+        of slopes it took 0.98 and 0.88 of the time without it in two pairs of runs, 1713
+        against 1717 variant-iterations (evaluations per variant median 34 against 41), at
+        costs 0.57 of the ones without it in geometric mean (lower on 38 of the 64); the
+        paper's walks and the B = 4 sweep 0.93 of the time, costs lower on 6 of 7
+        (docs/benchmark_notes.md, "The descent's restorations from the chord, on by
+        default"). False forms each restoration's first Jacobian at its start.
     descent_restore_mu: the LM damping mu that each feasibility solve of the descent starts
         from (its lm_mu_init; 1e-3, the default, is every LM solve's). A more damped first
         step stays nearer the tangent step's motion and keeps more of its gain: at B = 64
@@ -257,7 +260,7 @@ class SolverSettings:
     descent_mu: float = 1e-6
     descent_restore_iter: int = 60
     descent_restore_cost_scale: float = 1.0
-    descent_restore_chord: bool = False
+    descent_restore_chord: bool = True
     descent_restore_mu: float = 1e-3
     descent_restore_cap: float = 1.0
     descent_target: float = 0.0
