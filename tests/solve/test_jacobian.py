@@ -232,6 +232,45 @@ def test_a_jacobian_given_the_body_at_its_point_is_the_same_bit_for_bit():
             assert torch.equal(a.values(), b.values())
 
 
+def test_the_jacobians_primals_get_storage_of_their_own_and_the_same_values(monkeypatch):
+    """The pointwise Jacobian hands functorch's jvp primals that own their storage (a view
+    of a larger one costs a zero tangent of that whole storage per seed): `_own_storage`
+    copies a view, keeps a tensor that holds its storage, and the Jacobian's values are the
+    same to the bit either way."""
+    from torchgait.solve.gauss_newton import _LSQ
+    from torchgait.solve.penalty import SolverSettings
+
+    whole = torch.arange(24.0).view(2, 4, 3)
+    assert jacobian._own_storage(whole) is whole and jacobian._own_storage(None) is None
+    for view in (whole[:, :, 1], whole[1:], whole.transpose(0, 1)):
+        own = jacobian._own_storage(view)
+        assert torch.equal(own, view) and own.is_contiguous()
+        assert own.untyped_storage().nbytes() == own.numel() * own.element_size()
+    P = small_problem(load_skeleton(), slopes=(0.0, 0.2))
+    x = initial_guess(P)
+    lsq = _LSQ(P, SolverSettings())
+    _, r, _ = lsq.merit.violation_at(x, torch.ones(P.B, dtype=torch.bool))
+    lam, rho = 0.1 * torch.ones_like(r), torch.full((P.B,), 10.0, dtype=x.dtype)
+    ev = P.evaluate(x)
+    assert ev.body.pelvis.untyped_storage().nbytes() > ev.body.pelvis.numel() * 8  # a view
+    seen = []
+    real = torch.func.jvp
+
+    def spy(f, primals, tangents, *a, **k):
+        seen.extend(t.untyped_storage().nbytes() == t.numel() * t.element_size()
+                    for t in (*primals[:3], *primals[5]) if t is not None)
+        return real(f, primals, tangents, *a, **k)
+
+    monkeypatch.setattr(torch.func, "jvp", spy)
+    F0, J0 = lsq.sparse_jacobian(P, x, lam, rho, clamp=False, primal=[(ev.body, ev.kin)])
+    assert seen and all(seen)
+    monkeypatch.setattr(jacobian, "_own_storage", lambda t: t)
+    F1, J1 = lsq.sparse_jacobian(P, x, lam, rho, clamp=False, primal=[(ev.body, ev.kin)])
+    assert torch.equal(F0, F1)
+    for a, b in zip(J0, J1, strict=True):
+        assert torch.equal(a.values(), b.values())
+
+
 def _lsq_at_a_random_point(seed: int):
     """The one-step walk on two slopes near its guess, its LM least squares there, and
     random multipliers: (P, x, lsq, r, lam, rho)."""

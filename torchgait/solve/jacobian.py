@@ -149,6 +149,16 @@ def sample_tangents(problem, x: torch.Tensor, seeds: torch.Tensor):
     return state, (*out, dd_stage, dt_k)
 
 
+def _own_storage(t: torch.Tensor | None) -> torch.Tensor | None:
+    """t itself where it is contiguous and holds its whole storage, else a contiguous copy
+    (the same values in storage of its own); None stays None."""
+    if t is None:
+        return None
+    whole = t.storage_offset() == 0 and \
+        t.untyped_storage().nbytes() == t.numel() * t.element_size()
+    return t if whole and t.is_contiguous() else t.clone(memory_format=torch.contiguous_format)
+
+
 def compressed_jacobian(problem, x: torch.Tensor, seeds: torch.Tensor, outer,
                         mode: str = "pointwise", primal: tuple | None = None
                         ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -214,6 +224,14 @@ def _compressed_jacobian(problem, x, seeds, outer, mode, primal=None):
         parts = flat.split(widths, -1)
         dbody = type(body0)(*(t.contiguous().view(K, *p0.shape)
                               for t, p0 in zip(parts, body0, strict=True)))
+
+    # primals with storage of their own: functorch's jvp gives a primal that views a larger
+    # storage (the trunk line's ends are views of the frames' origins, (B, N, 31, 3)) a
+    # zero tangent the size of that whole storage for every seed, and copies the tangent
+    # in (`_new_zeros_with_same_feature_meta`): 2 x 4.3 MB filled and copied per Jacobian
+    # on the paper's walk. The values are the same.
+    body0 = type(body0)(*(_own_storage(p) for p in body0))
+    q, qd, qdd = (_own_storage(t) for t in (q, qd, qdd))
 
     def tail(q_, qd_, qdd_, d_, t_, body_):
         return outer(problem.assemble(q_, qd_, qdd_, d_, t_, body_))
