@@ -21,7 +21,7 @@ numbers beside it (.json; rewritten after every case with "complete": false, so 
 interrupted run keeps what it measured) and a figure beside both (.png: time per gait
 against B with the peers and the goals, and the largest sweep's variants on their grid).
 --render RUN.json writes the report and the figure again from a finished run's numbers,
-solving nothing. Medians of --repeats; the machine is noisy.
+solving nothing (beside RUN.json, with the suffixes .md and .png, unless --out is given). Medians of --repeats; the machine is noisy.
 --throughput adds the building blocks (one merit + gradient, one coloured Jacobian) per B.
 """
 
@@ -295,7 +295,7 @@ def throughput(variants, dtype, device, repeat, with_jacobian):
 
 
 # ----------------------------------------------------------------------------- report
-_GOAL_LEVEL_S = 10.0       # the issue's goals: the level walk alone in <= 10 s,
+_GOAL_LEVEL_S = 10.0       # the benchmark's goals: the level walk alone in <= 10 s,
 _GOAL_B64_S = 60.0         # and B = 64 variants in <= 60 s
 
 
@@ -315,125 +315,140 @@ def _sweep_axes(names: list[str]) -> dict | None:
     return out if out and all(len(v) == len(names) for v in out.values()) else None
 
 
-def write_figure(path: Path, info: dict, rows: list[dict], peers: dict) -> Path | None:
-    """The run as a picture (PNG at `path`): time per gait against B for each dtype, the
-    level walk, the peers' sequential time per gait and the goals (left); the largest
-    float64 sweep batch's variants on their grid of slopes x statures, coloured by cost,
-    with their iterations written in and the unconverged ones outlined (right). Returns
-    the path, or None where there is no row to draw."""
-    sweep = [r for r in rows if r["problem"] == "sweep"]
-    level = [r for r in rows if r["problem"] == "level"]
+def build_figure(info: dict, rows: list[dict], peers: dict):
+    """The run as a matplotlib Figure (`write_figure`), or None where there is no row."""
     if not rows:
         return None
+    import matplotlib
     import numpy as np
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import LogNorm
-    from matplotlib.figure import Figure
     from matplotlib.patches import Rectangle
     from matplotlib.ticker import FuncFormatter
 
-    big = max((r for r in sweep if r["dtype"] == "float64"), key=lambda r: r["B"], default=None)
-    fig = Figure(figsize=(11.5, 4.6), dpi=120, layout="constrained")
-    FigureCanvasAgg(fig)
-    ax, grid = fig.subplots(1, 2, width_ratios=[1.15, 1])
-    styles = {"float64": dict(color="C0", marker="o", ls="-"),
-              "float32": dict(color="C2", marker="s", ls="--")}
-    for dn in sorted({r["dtype"] for r in sweep}, key=lambda d: d != "float64"):
-        rs = sorted((r for r in sweep if r["dtype"] == dn), key=lambda r: r["B"])
-        st = styles.get(dn, dict(marker="^", ls=":"))
-        ax.plot([r["B"] for r in rs], [r["per_gait_s"] for r in rs], lw=1.8, ms=6,
-                label=f"torchgait sweep, {dn}", **st)
-        for r in rs:
-            if r["converged"] < r["B"]:
-                ax.annotate(f"{r['converged']}/{r['B']} conv.", (r["B"], r["per_gait_s"]),
-                            textcoords="offset points", xytext=(4, 6), fontsize=8,
-                            color="C3")
-    for r in level:
-        st = styles.get(r["dtype"], {})
-        ax.plot([1], [r["per_gait_s"]], marker="*", ms=13, ls="none",
-                color=st.get("color", "C1"), mec="k", mew=0.6,
-                label=f"level walk alone, {r['dtype']}: {r['per_gait_s']:.1f} s")
-    for name, p in peers.items():
-        runs = [x for x in p.get("runs", []) if not x["message"].startswith("not run")]
-        if not runs:
-            continue
-        pg = peer_per_gait(runs, info.get("peer_cold_share"))
-        ax.axhline(pg, color="C1", ls=":", lw=1.6,
-                   label=f"{name}, one gait after another: {pg:.1f} s per gait")
-        if big is not None:
-            ratio = pg / big["per_gait_s"]
-            ax.annotate("", xy=(big["B"], big["per_gait_s"]), xytext=(big["B"], pg),
-                        arrowprops=dict(arrowstyle="<->", color="C1", lw=1.0))
-            ax.text(big["B"] * 0.93, math.sqrt(pg * big["per_gait_s"]),
-                    f"{ratio:.1f}x\nper gait", ha="right", va="center", fontsize=9,
-                    color="C1")
-    if level:
-        ax.plot([1], [_GOAL_LEVEL_S], marker="_", ms=22, mew=2.2, ls="none", color="C3",
-                label=f"goal: level walk <= {_GOAL_LEVEL_S:g} s")
-    if any(r["B"] == 64 for r in sweep):
-        ax.plot([64], [_GOAL_B64_S / 64], marker="_", ms=22, mew=2.2, ls="none", color="C3",
-                alpha=0.55, label=f"goal: B = 64 in <= {_GOAL_B64_S:g} s")
-    Bs = sorted({r["B"] for r in rows})
-    ax.set_xscale("log", base=2)
-    ax.set_yscale("log")
-    ax.set_xticks(Bs, [str(b) for b in Bs])
-    plain = FuncFormatter(lambda v, _: f"{v:g}")
-    ax.yaxis.set_major_formatter(plain)
-    ax.yaxis.set_minor_formatter(FuncFormatter(
-        lambda v, _: f"{v:g}" if f"{v:g}"[0] in "25" else ""))
-    ax.set_xlabel("variants solved at once, B")
-    ax.set_ylabel("wall time per gait [s]")
-    ax.set_title("time per gait (median of the repeats)", fontsize=11)
-    ax.legend(loc="lower left", fontsize=8)
-    ax.grid(True, which="major", alpha=0.3)
-    # right: the largest float64 sweep's variants on their grid
-    axes = None if big is None else _sweep_axes(big.get("variants", []))
-    if big is None or axes is None or len(axes) != 2 or not big.get("costs"):
-        grid.set_axis_off()
-        grid.text(0.5, 0.5, "no sweep of slopes x statures in this run", ha="center",
-                  va="center", transform=grid.transAxes)
-    else:
-        (xa, xv), (ya, yv) = list(axes.items())
-        xs, ys = sorted(set(xv)), sorted(set(yv))
-        C = np.full((len(ys), len(xs)), np.nan)
-        pos = [c for c in big["costs"] if c > 0]
-        floor = min(pos) / 10 if pos else 1e-16    # a zero cost drawn a decade below the rest
-        for i, (a, b) in enumerate(zip(xv, yv, strict=True)):
-            C[ys.index(b), xs.index(a)] = max(big["costs"][i], floor)
-        im = grid.imshow(C, origin="lower", aspect="auto", cmap="viridis",
-                         norm=LogNorm(vmin=np.nanmin(C), vmax=max(np.nanmax(C),
-                                                                  np.nanmin(C) * 10)))
-        its = big.get("iterations") or [None] * len(xv)
-        status = big.get("status") or ["converged"] * len(xv)
-        for i, (a, b) in enumerate(zip(xv, yv, strict=True)):
-            cx, cy = xs.index(a), ys.index(b)
-            if its[i] is not None:
-                grid.text(cx, cy, str(its[i]), ha="center", va="center", fontsize=7.5,
-                          color="w" if C[cy, cx] < np.sqrt(np.nanmin(C) * np.nanmax(C))
-                          else "k")
-            if status[i] != "converged":
-                grid.add_patch(Rectangle((cx - 0.5, cy - 0.5), 1, 1, fill=False, ec="C3",
-                                         lw=2.0))
-        grid.set_xticks(range(len(xs)), [f"{v:.3g}" for v in xs], rotation=45)
-        grid.set_yticks(range(len(ys)), [f"{v:.3g}" for v in ys])
-        grid.set_xlabel(xa)
-        grid.set_ylabel(ya)
-        fig.colorbar(im, ax=grid, label="cost (UTP, the paper's scale)")
-        chained = f", along chains of {info['continuation']}" if info.get("continuation") \
-            else ""
-        grid.set_title(f"B = {big['B']}, float64{chained}: {big['converged']}/{big['B']} "
-                       f"converged in {big['wall_s']:.0f} s\n(number: LM iterations; red "
-                       "outline: not converged)", fontsize=10)
-    fig.suptitle(f"torchgait on {info.get('cpu', '?')} ({info.get('cpu_count', '?')} CPUs), "
-                 f"torch {info.get('torch', '?')}, {info.get('device', '?')}", fontsize=11)
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    from torchgait.export.plots import _STYLE, _figure
+
+    sweep = [r for r in rows if r["problem"] == "sweep"]
+    level = [r for r in rows if r["problem"] == "level"]
+    # the largest sweep batch, in float64 where the run has one
+    big = max(sweep, key=lambda r: (r["B"], r["dtype"] == "float64"), default=None)
+    fig = _figure((11.5, 4.6))
+    with matplotlib.rc_context(_STYLE):
+        ax, grid = fig.subplots(1, 2, width_ratios=[1.15, 1])
+        styles = {"float64": dict(color="C0", marker="o", ls="-"),
+                  "float32": dict(color="C2", marker="s", ls="--")}
+        for dn in sorted({r["dtype"] for r in sweep}, key=lambda d: d != "float64"):
+            rs = sorted((r for r in sweep if r["dtype"] == dn), key=lambda r: r["B"])
+            st = styles.get(dn, dict(marker="^", ls=":"))
+            ax.plot([r["B"] for r in rs], [r["per_gait_s"] for r in rs], lw=1.8, ms=6,
+                    label=f"torchgait sweep, {dn}", **st)
+            for r in rs:
+                if r["converged"] < r["B"]:
+                    ax.annotate(f"{r['converged']}/{r['B']} conv.", (r["B"], r["per_gait_s"]),
+                                textcoords="offset points", xytext=(4, 6), fontsize=8,
+                                color="C3")
+        for r in level:
+            st = styles.get(r["dtype"], {})
+            ax.plot([1], [r["per_gait_s"]], marker="*", ms=13, ls="none",
+                    color=st.get("color", "C1"), mec="k", mew=0.6,
+                    label=f"level walk alone, {r['dtype']}: {r['per_gait_s']:.1f} s")
+        colours = iter(["C1", "C4", "C5", "C6", "C8"])
+        for name, p in peers.items():
+            runs = p.get("runs", [])
+            if not runs or all(x["message"].startswith("not run") for x in runs):
+                continue    # refused the problem: no time to draw (the table says n/a)
+            pg = peer_per_gait(runs, info.get("peer_cold_share"))
+            c = next(colours, "C7")
+            ax.axhline(pg, color=c, ls=":", lw=1.6,
+                       label=f"{name}, one gait after another: {pg:.1f} s per gait")
+            if big is not None:
+                ax.annotate("", xy=(big["B"], big["per_gait_s"]), xytext=(big["B"], pg),
+                            arrowprops=dict(arrowstyle="<->", color=c, lw=1.0))
+                ax.text(big["B"] * 0.93, math.sqrt(pg * big["per_gait_s"]),
+                        f"{pg / big['per_gait_s']:.1f}x\nper gait", ha="right", va="center",
+                        fontsize=9, color=c)
+        if level:
+            ax.plot([1], [_GOAL_LEVEL_S], marker="_", ms=22, mew=2.2, ls="none", color="C3",
+                    label=f"goal: level walk <= {_GOAL_LEVEL_S:g} s")
+        if any(r["B"] == 64 for r in sweep):
+            ax.plot([64], [_GOAL_B64_S / 64], marker="_", ms=22, mew=2.2, ls="none",
+                    color="C3", alpha=0.55, label=f"goal: B = 64 in <= {_GOAL_B64_S:g} s")
+        Bs = sorted({r["B"] for r in rows})
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xticks(Bs, [str(b) for b in Bs])
+
+        def minor(v, _):        # 2 and 5 times a power of ten, whatever the decade
+            m = v / 10 ** math.floor(math.log10(v)) if v > 0 else 0.0
+            return f"{v:g}" if abs(m - 2) < 1e-6 or abs(m - 5) < 1e-6 else ""
+
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(FuncFormatter(minor))
+        ax.set_xlabel("variants solved at once, B")
+        ax.set_ylabel("wall time per gait [s]")
+        ax.set_title("time per gait (median of the repeats)", fontsize=11)
+        ax.legend(loc="best", fontsize=8)
+        ax.grid(True, which="major", alpha=0.3)
+        # right: the largest sweep's variants on their grid
+        axes = None if big is None else _sweep_axes(big.get("variants", []))
+        costs = [] if big is None else big.get("costs") or []
+        if axes is None or len(axes) != 2 or len(costs) != len(big["variants"]):
+            grid.set_axis_off()
+            grid.text(0.5, 0.5, "no sweep of slopes x statures in this run", ha="center",
+                      va="center", transform=grid.transAxes)
+        else:
+            (xa, xv), (ya, yv) = list(axes.items())
+            xs, ys = sorted(set(xv)), sorted(set(yv))
+            C = np.full((len(ys), len(xs)), np.nan)
+            good = [c for c in costs if math.isfinite(c) and c > 0]
+            floor = min(good) / 10 if good else 1e-16   # a zero cost: a decade below the rest
+            for i, (u, v) in enumerate(zip(xv, yv, strict=True)):
+                c = costs[i]
+                C[ys.index(v), xs.index(u)] = max(c, floor) if math.isfinite(c) else np.nan
+            lo = float(np.nanmin(C)) if np.isfinite(C).any() else floor
+            hi = float(np.nanmax(C)) if np.isfinite(C).any() else floor
+            im = grid.imshow(C, origin="lower", aspect="auto", cmap="viridis",
+                             norm=LogNorm(vmin=lo, vmax=max(hi, lo * 10)))
+            its = big.get("iterations") or [None] * len(xv)
+            status = big.get("status") or ["converged"] * len(xv)
+            for i, (u, v) in enumerate(zip(xv, yv, strict=True)):
+                cx, cy = xs.index(u), ys.index(v)
+                if its[i] is not None:
+                    dark = not np.isfinite(C[cy, cx]) or float(im.norm(C[cy, cx])) < 0.5
+                    grid.text(cx, cy, str(its[i]), ha="center", va="center", fontsize=7.5,
+                              color="w" if dark else "k")
+                if status[i] != "converged":
+                    grid.add_patch(Rectangle((cx - 0.5, cy - 0.5), 1, 1, fill=False, ec="C3",
+                                             lw=2.0))
+            grid.set_xticks(range(len(xs)), [f"{v:.3g}" for v in xs], rotation=45)
+            grid.set_yticks(range(len(ys)), [f"{v:.3g}" for v in ys])
+            grid.set_xlabel(xa)
+            grid.set_ylabel(ya)
+            fig.colorbar(im, ax=grid, label="cost (UTP, the paper's scale)")
+            chained = f", along chains of {info['continuation']}" \
+                if info.get("continuation") else ""
+            grid.set_title(f"B = {big['B']}, {big['dtype']}{chained}: {big['converged']}/"
+                           f"{big['B']} converged in {big['wall_s']:.0f} s\n(number: LM "
+                           "iterations; red outline: solver status not converged)",
+                           fontsize=10)
+        fig.suptitle(f"torchgait on {info.get('cpu', '?')} ({info.get('cpu_count', '?')} "
+                     f"CPUs), torch {info.get('torch', '?')}, {info.get('device', '?')}",
+                     fontsize=11)
+    return fig
+
+
+def write_figure(path: Path, info: dict, rows: list[dict], peers: dict) -> Path | None:
+    """The run as a picture (PNG at `path`, written atomically): time per gait against B
+    for each dtype, the level walk, the peers' sequential time per gait and the goals
+    (left); the largest sweep batch's variants (float64 where the run has it) on their grid
+    of slopes x statures, coloured by cost, with their iterations written in and those
+    whose solver status is not `converged` outlined (right). Returns the path, or None
+    where there is no row to draw."""
+    from torchgait.export.plots import _save
+
+    fig = build_figure(info, rows, peers)
+    if fig is None:
+        return None
+    return _save(fig, path)[0]
 
 
 def _median_row(runs: list[dict]) -> dict:
@@ -470,6 +485,12 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
                  fig: Path | None = None):
     """The markdown report at `out`; fig: the run's figure (`write_figure`), linked from it
     by its file name (so it belongs beside `out`), or None."""
+    out.write_text(_report_text(out, info, rows, peers, thr, fig))
+
+
+def _report_text(out: Path, info: dict, rows: list[dict], peers: dict, thr: list[dict],
+                 fig: Path | None = None) -> str:
+    """`write_report`'s markdown."""
     # BENCHMARKS.md: the hand-written summary (where the goals stand, what changed) first,
     # then this run, then the hand-written notes (docs/benchmark_summary.md and _notes.md)
     summary = ROOT / "docs" / "benchmark_summary.md"
@@ -523,7 +544,8 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
             f"solver.lm_damping_run = {info['lm_damping_run']:g}"
             + (" (Nielsen's update)" if info["lm_damping_run"] == 1 else "") + "."
             if info.get("lm_damping_run") is not None else ""), "",
-         *([f"![time per gait against B, and the largest sweep's variants]({fig.name})", "",
+         *([f"![time per gait against B, and the largest sweep's variants]("
+            f"{f'<{fig.name}>' if ' ' in fig.name else fig.name})", "",
             f"`{fig.name}`, beside this file: time per gait against B, with the level walk, "
             "the peers and the goals (left); the largest float64 sweep batch's variants on "
             "their grid, coloured by cost, with their iterations (right).", ""]
@@ -609,7 +631,7 @@ def write_report(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
     notes = ROOT / "docs" / "benchmark_notes.md"
     if out.name == "BENCHMARKS.md" and notes.exists():  # hand-written: install, profile
         L += ["", notes.read_text().rstrip()]
-    out.write_text("\n".join(L) + "\n")
+    return "\n".join(L) + "\n"
 
 
 def _pattern_cache_state() -> dict:
@@ -672,21 +694,47 @@ def _csv(kind):
 
 def _render(ap, src: Path, out: Path) -> int:
     """--render: the report and figure of a finished run, from its raw numbers."""
+    why = None
     try:
         data = json.loads(src.read_text())
     except OSError as e:
         ap.error(f"--render {str(src)!r}: cannot read it ({e.strerror})")
     except json.JSONDecodeError as e:
         ap.error(f"--render {str(src)!r}: not JSON ({e.msg}, line {e.lineno})")
-    missing = [k for k in ("info", "rows", "peers") if k not in data]
-    if not data.get("complete") or missing:
-        ap.error(f"--render {str(src)!r}: not a finished run's raw numbers ("
-                 + (f"no {', '.join(missing)}" if missing else '"complete" is not true')
-                 + "; an interrupted run keeps only its rows)")
-    fig = write_figure(out.with_suffix(".png"), data["info"], data["rows"], data["peers"])
+    except ValueError as e:        # not UTF-8 text, say
+        ap.error(f"--render {str(src)!r}: not JSON text ({e})")
+    if not isinstance(data, dict):
+        why = f"a JSON {type(data).__name__}, not an object"
+    else:
+        missing = [k for k in ("info", "rows", "peers") if k not in data]
+        if missing:
+            why = f"no {', '.join(missing)}: an interrupted run keeps only its rows and peers"
+        elif data.get("complete") is not True:
+            why = '"complete" is not true'
+    if why is None:
+        try:
+            # malformed numbers raise here, before anything is written
+            _report_text(out, data["info"], data["rows"], data["peers"],
+                         data.get("throughput", []), out.with_suffix(".png"))
+        except (KeyError, TypeError, AttributeError, ValueError) as e:
+            why = f"{type(e).__name__}: {e}"
+    if why is not None:
+        ap.error(f"--render {str(src)!r}: not a finished run's raw numbers ({why})")
+    fig = _figure_or_warn(out.with_suffix(".png"), data["info"], data["rows"], data["peers"])
     write_report(out, data["info"], data["rows"], data["peers"], data.get("throughput", []), fig)
     print(f"wrote {out}" + (f" and {fig}" if fig else "") + f" from {src}")
     return 0
+
+
+def _figure_or_warn(path: Path, info: dict, rows: list[dict], peers: dict) -> Path | None:
+    """`write_figure`, or None with a warning where drawing fails: a finished run's report
+    must not be lost to its picture."""
+    try:
+        return write_figure(path, info, rows, peers)
+    except Exception as e:  # noqa: BLE001 -- any drawing error; the report is what matters
+        print(f"warning: the figure {str(path)!r} was not written ({type(e).__name__}: {e})",
+              file=sys.stderr)
+        return None
 
 
 def main(argv=None) -> int:
@@ -733,7 +781,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tiny", action="store_true", help="a one-step problem (smoke test)")
     ap.add_argument("--config", default=str(ROOT / "configs" / "level.yaml"))
     ap.add_argument("--sweep-config", default=str(ROOT / "configs" / "sweep_slope_stature.yaml"))
-    ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
+    ap.add_argument("--out", default=None,
+                    help="the report's file name (default: BENCHMARKS.md in the checkout; "
+                         "with --render, the raw numbers' name with the suffix .md)")
     ap.add_argument("--render", metavar="RUN.json", default=None,
                     help="solve nothing: write --out's report and figure from the raw numbers "
                          "of a finished run (its .json)")
@@ -741,6 +791,9 @@ def main(argv=None) -> int:
     from torchgait.malloc import tune_malloc
 
     malloc_tuned = tune_malloc()   # as torchgait's CLI and worker processes do (malloc.py)
+    if args.out is None:
+        args.out = str(Path(args.render).with_suffix(".md") if args.render is not None
+                       else ROOT / "BENCHMARKS.md")
     out = Path(args.out)
     # checked before any solve: a run of an hour must not end on an unwritable report
     if out.is_dir():
@@ -752,6 +805,9 @@ def main(argv=None) -> int:
     if raw == out:
         ap.error(f"--out {args.out!r} ends in .json, the name of the raw numbers beside the "
                  f"report: give the report's file name (e.g. {str(out.with_suffix('.md'))!r})")
+    if out.suffix.lower() == ".png":
+        ap.error(f"--out {args.out!r} ends in .png, the name of the figure beside the report: "
+                 f"give the report's file name (e.g. {str(out.with_suffix('.md'))!r})")
     if args.render is not None:
         return _render(ap, Path(args.render), out)
     if args.continuation and args.tiny:
@@ -870,7 +926,7 @@ def main(argv=None) -> int:
                 if device.type == "cpu" else [])
     raw.write_text(json.dumps(dict(complete=True, info=info, rows=rows, peers=peers,
                                    throughput=thr), indent=2, default=str) + "\n")
-    fig = write_figure(out.with_suffix(".png"), info, rows, peers)
+    fig = _figure_or_warn(out.with_suffix(".png"), info, rows, peers)
     write_report(out, info, rows, peers, thr, fig)
     print(f"wrote {out}, {raw}" + (f" and {fig}" if fig else ""))
     return 0

@@ -201,10 +201,10 @@ def test_a_variant_that_keeps_no_descent_cycle_gets_the_full_phase(monkeypatch):
 
 
 def test_descent_restore_chord_hands_each_restoration_its_steps_jacobian(monkeypatch):
-    """solver.descent_restore_chord: each descent restoration gets the Jacobian that its
+    """solver.descent_restore_chord (on by default): each descent restoration gets the Jacobian that its
     cycle's tangent step took (None for a variant's first cycle, which forms its own; after
     a kept cycle the last Jacobian of the restoration that reached the motion), and the
-    variant ends `converged` (the default); off, no restoration gets one."""
+    variant ends `converged`; off, no restoration gets one."""
     import importlib
 
     from torchgait.api import solve_phases

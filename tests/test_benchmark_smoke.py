@@ -75,22 +75,39 @@ def test_benchmark_script_runs_and_writes_tables(bench, tmp_path):
     again = tmp_path / "RENDERED.md"
     assert bench.main(["--render", str(out.with_suffix(".json")), "--out", str(again)]) == 0
     assert again.read_text() == text.replace("BENCH.png", "RENDERED.png")
-    assert again.with_suffix(".png").read_bytes()[:8] == png.read_bytes()[:8]
+    assert again.with_suffix(".png").read_bytes() == png.read_bytes()
+    # without --out, beside the raw numbers: never over the checkout's BENCHMARKS.md
+    assert bench.main(["--render", str(out.with_suffix(".json"))]) == 0
+    assert out.read_text() == text
 
 
 def test_render_refuses_what_is_not_a_finished_run(bench, tmp_path, capsys):
-    cut = tmp_path / "cut.json"
-    cut.write_text(json.dumps({"complete": False, "rows": []}))
-    bad = tmp_path / "bad.json"
-    bad.write_text("{not json")
-    for src, why in ((cut, "not a finished run's raw numbers (no info, peers"),
-                     (bad, "not JSON"), (tmp_path / "none.json", "cannot read it")):
+    def file(name, text):
+        (tmp_path / name).write_bytes(text if isinstance(text, bytes) else text.encode())
+        return tmp_path / name
+
+    cases = (
+        (file("cut.json", json.dumps({"complete": False, "rows": [], "peers": {}})),
+         "not a finished run's raw numbers (no info: an interrupted run"),
+        (file("half.json", json.dumps({"complete": False, "info": {}, "rows": [], "peers": {}})),
+         '"complete" is not true'),
+        (file("list.json", "[1, 2]"), "a JSON list, not an object"),
+        (file("thin.json", json.dumps({"complete": True, "info": {}, "rows": [], "peers": {}})),
+         "KeyError"),
+        (file("bad.json", "{not json"), "not JSON"),
+        (file("latin.json", b"\xff\xfe"), "not JSON text"),
+        (tmp_path / "none.json", "cannot read it"))
+    for src, why in cases:
         with pytest.raises(SystemExit) as e:
             bench.main(["--render", str(src), "--out", str(tmp_path / "R.md")])
         assert e.value.code == 2
         err = capsys.readouterr().err
         assert f"--render {str(src)!r}" in err and why in err
     assert not (tmp_path / "R.md").exists() and not (tmp_path / "R.png").exists()
+    # the report may not take the figure's name
+    with pytest.raises(SystemExit) as e:
+        bench.main(["--render", str(cases[0][0]), "--out", str(tmp_path / "R.png")])
+    assert e.value.code == 2 and "ends in .png" in capsys.readouterr().err
 
 
 def test_sweep_axes_come_from_the_variant_names(bench):
@@ -104,7 +121,8 @@ def test_sweep_axes_come_from_the_variant_names(bench):
 
 
 def test_figure_draws_a_grid_with_an_unconverged_variant(bench, tmp_path):
-    from matplotlib.image import imread
+    from matplotlib.image import AxesImage, imread
+    from matplotlib.patches import Rectangle
 
     names = [f"s__slope{a}_stature{h}" for a in (0.0, 0.1) for h in (1.6, 1.8)]
     row = dict(problem="sweep", dtype="float64", B=4, wall_s=8.0, per_gait_s=2.0,
@@ -116,12 +134,30 @@ def test_figure_draws_a_grid_with_an_unconverged_variant(bench, tmp_path):
              "slsqp": {"runs": [dict(wall_s=0.1, message="not run: too many equalities")]},
              "absent": {"missing": "not installed"}}
     info = dict(cpu="test CPU", cpu_count=2, torch="x", device="cpu", continuation="slope")
+    fig = bench.build_figure(info, [level, row], peers)
+    times, grid = fig.axes[:2]
+    images = [a for a in grid.get_children() if isinstance(a, AxesImage)]
+    assert len(images) == 1 and images[0].get_array().shape == (2, 2)
+    # the grid: slope along x, stature along y; the zero cost drawn a decade below the rest
+    assert images[0].get_array()[1, 1] == 2e-9 and images[0].get_array()[0, 1] == 3e-6
+    outlines = [p for p in grid.patches if isinstance(p, Rectangle) and not p.get_fill()]
+    assert len(outlines) == 1 and outlines[0].get_xy() == (0.5, 0.5)  # slope 0.1, 1.8 m
+    assert sorted(t.get_text() for t in grid.texts) == ["20", "30", "300", "40"]
+    legend = [t.get_text() for t in times.get_legend().get_texts()]
+    assert any(t.startswith("ipopt") for t in legend)
+    assert not any(t.startswith(("slsqp", "absent")) for t in legend)  # refused / missing
+    assert any("10.0x" in t.get_text() for t in times.texts)           # 20 s against 2 s
     path = bench.write_figure(tmp_path / "F.png", info, [level, row], peers)
     assert path == tmp_path / "F.png"
     h, w, _ = imread(path).shape
     assert (w, h) == (1380, 552)                # 11.5 x 4.6 in at 120 dpi
     assert bench.write_figure(tmp_path / "G.png", info, [], peers) is None
     assert not (tmp_path / "G.png").exists()
+    # a float32-only run still draws its sweep; names that are no grid get the notice
+    f32 = bench.build_figure(info, [dict(row, dtype="float32")], {})
+    assert any(isinstance(a, AxesImage) for a in f32.axes[1].get_children())
+    flat = bench.build_figure(info, [dict(row, variants=["a", "b", "c", "d"])], {})
+    assert "no sweep of slopes x statures" in flat.axes[1].texts[0].get_text()
 
 
 def test_sweep_grid_has_b_variants(bench):

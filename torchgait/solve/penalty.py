@@ -178,7 +178,7 @@ class SolverSettings:
         (`solve_batch_lm`'s jacobians). A feasibility solve that
         ends after that one iteration forms no Jacobian, and hands the same one on to the
         next cycle. With the LM inner solver only. On by default: at B = 64 along chains
-        of slopes it took 0.98 and 0.88 of the time without it in two pairs of runs, 1713
+        of slopes it took 0.98 and 0.88 of the time taken without it in two pairs of runs, 1713
         against 1717 variant-iterations (evaluations per variant median 34 against 41), at
         costs 0.57 of the ones without it in geometric mean (lower on 38 of the 64); the
         paper's walks and the B = 4 sweep 0.93 of the time, costs lower on 6 of 7
@@ -189,7 +189,8 @@ class SolverSettings:
         step stays nearer the tangent step's motion and keeps more of its gain: at B = 64
         along chains of slopes 0.1 gave costs 6.6 times lower in geometric mean (median
         1.2e-8 against 1.0e-7, lower on 46 of the 64) in 2799 against 1788
-        variant-iterations and 1.34 of the time (docs/benchmark_notes.md). For lower
+        variant-iterations and 1.34 of the time (docs/benchmark_notes.md; measured with
+        descent_restore_chord off, before it became the default). For lower
         costs at more time; `descent_cycles: 4` makes the opposite trade.
     descent_restore_cap: a feasibility solve of the descent stops, and its cycle is a miss,
         at an accepted iterate that is not yet within every tolerance and costs more than
@@ -197,7 +198,8 @@ class SolverSettings:
         every restoration runs to its end. A restoration that has climbed above that cost
         mostly ends above it (a miss after all); on two chains of the B = 64 sweep, 1
         (the default) took 199 against 214 and 165 against 168 iterations to the same
-        costs, bit for bit (docs/benchmark_notes.md). Must be 0 or >= 1.
+        costs, bit for bit (docs/benchmark_notes.md; descent_restore_chord off). Must be
+        0 or >= 1.
     descent_target: a cost at or below which a variant's descent phase stops (the cost
         `GaitProblem.weighted_cost` gives: summary.json's `cost_weighted`, which is its
         `cost`, the UTP term, under the default weights): a variant whose
