@@ -129,7 +129,7 @@ def main(argv=None) -> int:
                 dq = (one.problem.evaluate(one.result.x).q[0] - q_batch[b]).abs().max()
             print(f"  {v.name}: {one.result.status[0]}, {time.perf_counter() - t1:.1f} s, "
                   f"max |q_alone - q_batch| at the samples = {float(dq):.2e} "
-                  f"(rad or m; issue bound 1e-6)", flush=True)
+                  f"(rad or m; the bound is 1e-6)", flush=True)
     costs = [r["cost"] for r in rows]
     print(f"\ncost rises with slope (level < 0.15 < 0.30): {costs[0] < costs[1] < costs[2]}")
     print(f"results in {out}")
