@@ -178,8 +178,8 @@ class SolverSettings:
         (`solve_batch_lm`'s jacobians). A feasibility solve that
         ends after that one iteration forms no Jacobian, and hands the same one on to the
         next cycle. With the LM inner solver only. On by default: at B = 64 along chains
-        of slopes it took 0.98 and 0.88 of the time taken without it in two pairs of runs, 1713
-        against 1717 variant-iterations (evaluations per variant median 34 against 41), at
+        of slopes it took 0.90 of the time taken without it over four alternating pairs,
+        1713 against 1717 variant-iterations (evaluations per variant median 34 against 41), at
         costs 0.57 of the ones without it in geometric mean (lower on 38 of the 64); the
         paper's walks and the B = 4 sweep 0.93 of the time, costs lower on 6 of 7
         (docs/benchmark_notes.md, "The descent's restorations from the chord, on by
