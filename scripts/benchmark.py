@@ -64,14 +64,19 @@ def _grid(B: int) -> tuple[int, int]:
     return a, B // a
 
 
-def sweep_variants(config: Path, B: int, continuation: str | None = None):
+def sweep_variants(config: Path, B: int, continuation: str | None = None,
+                   heads: str | None = None):
     """B variants: a grid of slopes in [0, 0.15] x statures in [1.55, 1.85] m; with
-    continuation (an axis: slope or stature) solved along its chains (solver.continuation)."""
+    continuation (an axis: slope or stature) solved along its chains (solver.continuation),
+    and with heads (the other axis) the chains' first variants from each other
+    (solver.continuation_heads)."""
     from torchgait.config import expand_variants, load_config
 
     cfg = load_config(config)
     if continuation:
         cfg = replace(cfg, solver=replace(cfg.solver, continuation=continuation))
+    if heads:
+        cfg = replace(cfg, solver=replace(cfg.solver, continuation_heads=heads))
     a, b = _grid(B)
     lin = lambda lo, hi, k: [round(lo + (hi - lo) * i / (k - 1), 6) for i in range(k)] \
         if k > 1 else [round((lo + hi) / 2, 6)]  # noqa: E731
@@ -530,6 +535,9 @@ def _report_text(out: Path, info: dict, rows: list[dict], peers: dict, thr: list
             "(solver.continuation): the variants that differ only in it, in its order, each "
             "from the solution of its predecessor (the first from the guess)."
             if info.get("continuation") else "")
+         + (f" The chains' first variants started from each other along "
+            f"`{info['continuation_heads']}` (solver.continuation_heads), from two roots at "
+            "its ends." if info.get("continuation_heads") else "")
          + (f" torchgait's descent phase stopped each variant at its first cost at or below "
             f"{info['descent_target']:g} (solver.descent_target; the peers' stop is their own)."
             if info.get("descent_target") else "")
@@ -766,6 +774,10 @@ def main(argv=None) -> int:
                     help="solve the sweep batches along chains of this axis, each variant "
                          "from its solved neighbour (solver.continuation), and the peers "
                          "along the first chain likewise ('': every variant from the guess)")
+    ap.add_argument("--continuation-heads", default="", choices=["", "slope", "stature"],
+                    help="with --continuation, the chains' first variants also start from "
+                         "each other along this axis, from two roots at its ends "
+                         "(solver.continuation_heads; '': each from the guess)")
     ap.add_argument("--descent-target", type=float, default=None,
                     help="torchgait's solver.descent_target: the descent phase stops a variant "
                          "at a cost at or below this (default: the config's)")
@@ -810,6 +822,10 @@ def main(argv=None) -> int:
                  f"give the report's file name (e.g. {str(out.with_suffix('.md'))!r})")
     if args.render is not None:
         return _render(ap, Path(args.render), out)
+    if args.continuation_heads and (not args.continuation
+                                    or args.continuation_heads == args.continuation):
+        ap.error(f"--continuation-heads {args.continuation_heads}: needs --continuation along "
+                 "the other axis")
     if args.continuation and args.tiny:
         ap.error("--continuation with --tiny: the tiny problem's variants are not a sweep of "
                  "slopes and statures")
@@ -845,7 +861,8 @@ def main(argv=None) -> int:
         if args.tiny:
             return tiny_variants(B)
         return level_variants(args.config) if problem == "level" else \
-            sweep_variants(Path(args.sweep_config), B, args.continuation or None)
+            sweep_variants(Path(args.sweep_config), B, args.continuation or None,
+                           args.continuation_heads or None)
 
     def checkpoint():
         # the raw numbers so far, after every case: an interrupted run keeps them
@@ -888,6 +905,13 @@ def main(argv=None) -> int:
 
         # the peers follow the first chain, as far as --peer-variants goes
         chains = continuation_chains(pvs, args.continuation)
+        # torchgait's share of variants from the guess: the chains' first variants, or with
+        # heads only their roots
+        cold_n = len(chains)
+        if args.continuation_heads:
+            from torchgait.api import continuation_heads
+
+            cold_n -= len(continuation_heads(pvs, chains, args.continuation_heads))
         pvs = [pvs[b] for b in chains[0]]
     pvs = pvs[:args.peer_variants]
     for name in args.peers:
@@ -918,7 +942,8 @@ def main(argv=None) -> int:
                 peer_variants=len(pvs), peer_B=peer_B, peer_max_iter=args.peer_max_iter,
                 peer_max_time=args.peer_max_time, total_s=time.perf_counter() - t_all,
                 continuation=args.continuation or None, **flags,
-                peer_cold_share=None if chains is None else len(chains) / peer_B,
+                peer_cold_share=None if chains is None else cold_n / peer_B,
+                continuation_heads=args.continuation_heads or None,
                 defaults=dict(vars(SolverSettings())), pattern_cache=pattern_cache,
                 malloc_tuned=malloc_tuned,
                 **_versions(),

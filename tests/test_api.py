@@ -638,6 +638,100 @@ def test_a_chain_goes_on_from_its_last_converged_variant(monkeypatch):
     assert torch.equal(sol.x0[5], api.transfer_x(P.select([4]), x[4:5], P.select([5]))[0])
 
 
+def test_continuation_heads_start_from_two_roots_at_the_ends():
+    """continuation_heads: per group of the other axes, the chains' first variants along
+    the axis from two roots at its ends, the lower half from below, the upper from above."""
+    from torchgait.api import continuation_chains, continuation_heads
+
+    cfg = {**TINY, "sweep": {"friction": [0.4, 0.5], "stature": [1.5, 1.6, 1.7, 1.8, 1.9],
+                             "slope": [0.0, 0.1]}, "solver": {"continuation": "slope"}}
+    variants = expand_variants(config_from_dict(cfg))
+    chains = continuation_chains(variants, "slope")         # 10 chains of 2
+    first = {(v.params["friction"], v.params["stature"]): b for b, v in enumerate(variants)
+             if v.params["slope"] == 0.0}
+    heads = continuation_heads(variants, chains, "stature")
+    for f in (0.4, 0.5):
+        h = [first[(f, t)] for t in (1.5, 1.6, 1.7, 1.8, 1.9)]
+        # roots 1.5 and 1.9; 1.6 from 1.5; 1.7 and 1.8 from above (m // 2 = 2)
+        assert h[0] not in heads and h[4] not in heads
+        assert (heads[h[1]], heads[h[2]], heads[h[3]]) == (h[0], h[3], h[4])
+    assert len(heads) == 6
+    two = expand_variants(config_from_dict(CHAINED))        # two statures: two roots
+    assert continuation_heads(two, continuation_chains(two, "slope"), "stature") == {}
+    with pytest.raises(ValueError, match="continuation_heads = 'gait.mu'"):
+        continuation_heads(variants, chains, "gait.mu")
+
+
+def test_chains_heads_start_from_each_other_in_generations(monkeypatch):
+    """solve_chains with heads, in this process, with a stand-in solve (x0 + 1, 'converged'
+    but for the variant named): the roots first, then each head from its head's solution,
+    a head after a failed one from the guess, then the chains' later links as before."""
+    from torchgait import api
+
+    cfg = {**TINY, "sweep": {"stature": [1.6, 1.7, 1.8, 1.9, 2.0], "slope": [0.0, 0.1]},
+           "run": {"batch_size": 8}, "solver": {"continuation": "slope",
+                                                "continuation_heads": "stature"}}
+    variants = expand_variants(config_from_dict(cfg))   # chains [0, 1], [2, 3], ..., [8, 9]
+    failing = variants[8].name                           # the root at 2.0 m
+    batches = []
+
+    def fake(vs, *, x0, **kw):
+        batches.append([v.name for v in vs])
+        P = api.build_problem(vs)
+        res = _result(P, x0 + 1.0, ["max_iter" if v.name == failing else "converged"
+                                    for v in vs])
+        return api.Solution(P, res, list(vs), x0, 0.0)
+
+    monkeypatch.setattr(api, "solve_variants", fake)
+    chains = api.continuation_chains(variants, "slope")
+    heads = api.continuation_heads(variants, chains, "stature")
+    assert heads == {2: 0, 4: 6, 6: 8}
+    sol = api.solve_chains(variants, chains, workers=1, heads=heads)
+    n = [v.name for v in variants]
+    assert batches == [[n[0], n[8]], [n[2], n[6]], [n[4]], [n[1], n[3], n[5], n[7], n[9]]]
+    started = {b: e["started_from"] for b, e in sol.extra.items() if b % 2 == 0}
+    assert started == {0: "initial guess", 8: "initial guess", 2: n[0],
+                       6: "initial guess", 4: n[6]}
+    P, x = sol.problem, sol.result.x
+    assert torch.equal(sol.x0[2], api.transfer_x(P.select([0]), x[:1], P.select([2]))[0])
+    assert torch.equal(sol.x0[4], api.transfer_x(P.select([6]), x[6:7], P.select([4]))[0])
+    # through the config: solve_variants hands solve_chains the heads of its axis
+    monkeypatch.undo()
+    given = {}
+    monkeypatch.setattr(api, "solve_chains", lambda vs, ch, **kw: given.update(kw) or "ok")
+    assert api.solve_variants(variants, workers=1) == "ok" and given["heads"] == heads
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match="heads link the chains' first variants only"):
+        api.solve_chains(variants, chains, workers=1, heads={1: 0})
+    with pytest.raises(ValueError, match="cycle"):
+        api.solve_chains(variants, chains, workers=1, heads={0: 2, 2: 0})
+
+
+def test_chains_heads_on_two_workers_are_the_same_as_in_this_process():
+    """The heads' schedule on two workers gives each variant the start and the bits it
+    gets in this process (roots first, each head from its head)."""
+    from torchgait.api import solve_variants
+
+    cfg = {**CHAINED, "sweep": {"slope": [0.0, 0.2], "stature": [1.6, 1.75, 1.9]},
+           "solver": {**CHAINED["solver"], "continuation_heads": "stature"}}
+    variants = expand_variants(config_from_dict(cfg))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = solve_variants(variants, workers=1)
+    finally:
+        torch.set_num_threads(threads)
+    from torchgait.api import continuation_chains, continuation_heads, solve_chains
+
+    chains = continuation_chains(variants, "slope")          # [0, 3], [1, 4], [2, 5]
+    heads = continuation_heads(variants, chains, "stature")
+    assert heads == {1: 2}                                    # 1.75 m from 1.9 m
+    two = solve_chains(variants, chains, workers=2, threads=1, heads=heads)
+    assert one.extra[1]["started_from"] == variants[heads[1]].name
+    assert torch.equal(two.x0, one.x0) and two.extra == one.extra
+    assert torch.equal(two.result.x, one.result.x) and two.result.status == one.result.status
+
+
 def test_a_float32_transfer_of_durations_at_their_bound_is_finite():
     from torchgait.api import transfer_x
 

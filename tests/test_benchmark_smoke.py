@@ -188,6 +188,12 @@ def test_benchmark_refuses_a_negative_descent_target(bench, capsys):
         bench.main(["--tiny", "--batches", "1", "--peers", "none", "--lm-damping-run", "0.5"])
     assert e.value.code == 2
     assert "--lm-damping-run 0.5: allowed a finite number >= 1" in capsys.readouterr().err
+    for bad in (["--continuation-heads", "stature"],
+                ["--continuation", "slope", "--continuation-heads", "slope"]):
+        with pytest.raises(SystemExit) as e:
+            bench.main(["--tiny", "--batches", "1", "--peers", "none", *bad])
+        assert e.value.code == 2
+        assert "needs --continuation along the other axis" in capsys.readouterr().err
 
 
 def test_an_interrupted_benchmark_keeps_the_cases_it_finished(bench, tmp_path, monkeypatch):

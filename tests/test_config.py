@@ -230,6 +230,22 @@ BAD = {
                                ["solver.continuation = 'slope'", "sweep.slope has one value"]),
     "continuation not a string": ({"solver": {"continuation": 3}},
                                   ["solver.continuation = 3", "non-empty string or null"]),
+    "heads without continuation": ({"solver": {"continuation_heads": "stature"},
+                                    "sweep": {"slope": [0.0, 0.1], "stature": [1.6, 1.8]}},
+                                   ["solver.continuation_heads = 'stature'",
+                                    "needs solver.continuation"]),
+    "heads along the continuation": ({"solver": {"continuation": "slope",
+                                                 "continuation_heads": "slope"},
+                                      "sweep": {"slope": [0.0, 0.1], "stature": [1.6, 1.8]}},
+                                     ["solver.continuation_heads = 'slope'",
+                                      "another sweep axis than solver.continuation ('slope')"]),
+    "heads unknown axis": ({"solver": {"continuation": "slope", "continuation_heads": "mu"},
+                            "sweep": {"slope": [0.0, 0.1], "stature": [1.6, 1.8]}},
+                           ["solver.continuation_heads = 'mu'",
+                            "one of the sweep's axes as written (slope, stature) or null"]),
+    "heads one value": ({"solver": {"continuation": "slope", "continuation_heads": "stature"},
+                         "sweep": {"slope": [0.0, 0.1], "stature": [1.6]}},
+                        ["solver.continuation_heads = 'stature'", "sweep.stature has one value"]),
     "non-mapping top level": ([1, 2], ["top level = [1, 2]", "must be a mapping"]),
     "non-string key": ({3: 1}, ["[3] = 1", "keys must be strings"]),
     "sweep unknown axis": ({"sweep": {"slop": [0.1]}},
@@ -433,6 +449,12 @@ def test_with_overrides():
     assert chained.solver.continuation == "slope"
     assert {v.config.solver.continuation for v in expand_variants(chained)} == {"slope"}
     assert with_overrides(chained, continuation="none").solver.continuation is None
+    headed = with_overrides(chained, continuation_heads="stature")
+    assert headed.solver.continuation_heads == "stature"
+    # the continuation off takes its heads with it; heads along the continuation are refused
+    assert with_overrides(headed, continuation="none").solver.continuation_heads is None
+    with pytest.raises(ConfigError, match="another sweep axis than solver.continuation"):
+        with_overrides(headed, continuation="stature")
     with pytest.raises(ConfigError, match="<command line>: solver.continuation = 'slop': must be "
                                           "one of the sweep's axes as written"):
         with_overrides(cfg, continuation="slop")

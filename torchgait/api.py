@@ -146,6 +146,29 @@ def continuation_chains(variants: list[Variant], axis: str) -> list[list[int]]:
     return list(chains.values())
 
 
+def continuation_heads(variants: list[Variant], chains: list[list[int]], axis: str) -> dict:
+    """{first variant of a chain: the first variant of another chain it starts from} along
+    the sweep axis `axis` (solver.continuation_heads): the chains' first variants that agree
+    on every other axis, in the order given, start from each other, from two roots at the
+    ends (the first and the last value, so that two workers have work from the start), the
+    lower half from its lower neighbour and the upper half from its upper one. A root is
+    not a key."""
+    groups: dict = {}
+    for c in chains:
+        v = variants[c[0]]
+        if axis not in v.params:
+            raise ValueError(f"solver.continuation_heads = {axis!r}: variant {v.name!r} has no "
+                             f"such sweep axis (its axes: {', '.join(v.params) or 'none'})")
+        rest = tuple((a, repr(val)) for a, val in v.params.items() if a != axis)
+        groups.setdefault(rest, []).append(c[0])
+    parent = {}
+    for heads in groups.values():
+        m = len(heads)
+        for i in range(1, m - 1):
+            parent[heads[i]] = heads[i - 1] if i < m // 2 else heads[i + 1]
+    return parent
+
+
 @dataclass
 class Solution:
     """A solved batch: the problem, the per-variant result, the variants' names and params."""
@@ -218,9 +241,11 @@ def solve_variants(variants: list[Variant], *, device=None, dtype=None, progress
     workers = base.run.workers if workers is None else workers
     if continuation and base.solver.continuation is not None and x0 is None \
             and len(variants) > 1:
-        return solve_chains(variants, continuation_chains(variants, base.solver.continuation),
-                            device=device, dtype=dtype, progress=progress, settings=settings,
-                            workers=workers, on_chunk=on_chunk)
+        chains = continuation_chains(variants, base.solver.continuation)
+        heads = None if base.solver.continuation_heads is None else \
+            continuation_heads(variants, chains, base.solver.continuation_heads)
+        return solve_chains(variants, chains, device=device, dtype=dtype, progress=progress,
+                            settings=settings, workers=workers, on_chunk=on_chunk, heads=heads)
     if workers > 1 and len(variants) > 1:
         return solve_in_processes(variants, workers, device=device, dtype=dtype, x0=x0,
                                   settings=settings, on_chunk=on_chunk)
@@ -249,6 +274,27 @@ def _neighbour_start(P: GaitProblem, variants, a: int, xa: torch.Tensor, b: int)
     return x, {"started_from": variants[a].name}
 
 
+def _head_depths(heads: dict, firsts: set) -> dict:
+    """{first variant: its depth in the heads' tree (0: a root)} for the chains' first
+    variants `firsts`; a ValueError where heads names another variant or has a cycle."""
+    if set(heads) - firsts or set(heads.values()) - firsts:
+        raise ValueError("solve_chains: heads link the chains' first variants only")
+    depth: dict = {}
+    for h in firsts:
+        path, a = [], h
+        while a in heads and a not in depth:
+            if a in path:
+                raise ValueError(f"solve_chains: heads have a cycle through variant {a}")
+            path.append(a)
+            a = heads[a]
+        d = depth.get(a, 0)
+        depth.setdefault(a, d)
+        for b in reversed(path):
+            d += 1
+            depth[b] = d
+    return depth
+
+
 def _origin(base: RunConfig) -> str:
     return "solver.warm_start" if base.solver.warm_start is not None else "initial guess"
 
@@ -256,7 +302,7 @@ def _origin(base: RunConfig) -> str:
 def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=None, dtype=None,
                  progress=None, settings: SolverSettings | None = None,
                  workers: int | None = None, on_chunk=None, threads: int | None = None,
-                 starts: dict | None = None) -> Solution:
+                 starts: dict | None = None, heads: dict | None = None) -> Solution:
     """The variants solved along chains (`continuation_chains`): each chain's first variant
     starts from the guess (or solver.warm_start, where set), each later one from the
     solution of the last variant before it in its chain that converged (`transfer_x`), or
@@ -284,6 +330,10 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
     `started_from`). on_chunk(indices, Solution) is called as variants end, as in
     `solve_in_processes`; progress(event) gets the in-process batches' iterations, the
     event's phase prefixed with "link k/K".
+    heads: None, or {a chain's first variant: another chain's first variant}
+    (`continuation_heads`): the first starts from the other's solution where it converged
+    (else from the guess), after it; a first variant named in starts keeps that start.
+    In this process the first variants are then solved by generations of that tree.
     """
     base = _check_same_structure(variants)
     workers = base.run.workers if workers is None else workers
@@ -292,12 +342,15 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
         raise ValueError("solve_chains: the chains must be non-empty and hold every variant's "
                          "index once")
     starts = starts or {}
-    if set(starts) - {c[0] for c in chains}:
+    firsts = {c[0] for c in chains}
+    if set(starts) - firsts:
         raise ValueError("solve_chains: starts are for the chains' first variants only")
+    heads = {h: p for h, p in (heads or {}).items() if h not in starts}
+    depth = _head_depths(heads, firsts)
     if workers > 1 and len(chains) > 1:
         return solve_in_processes(variants, workers, device=device, dtype=dtype,
                                   settings=settings, on_chunk=on_chunk, chains=chains,
-                                  threads=threads, starts=starts)
+                                  threads=threads, starts=starts, heads=heads)
     t0 = time.perf_counter()
     P = build_problem(variants, device=device, dtype=dtype)
     settings = settings or solver_settings(base)
@@ -305,18 +358,28 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
     parts, extra = [], {}
     K = max(len(c) for c in chains)
     width = base.run.batch_size
+    chain_of = {c[0]: ci for ci, c in enumerate(chains)}
     for k in range(K):
         live = [ci for ci, c in enumerate(chains) if k < len(c)]
-        for lo in range(0, len(live), width):
-            group = live[lo:lo + width]
+        # the first variants by generations of the heads' tree (one generation without it)
+        gens = [live] if k > 0 or not heads else \
+            [[ci for ci in live if depth[chains[ci][0]] == d]
+             for d in range(max(depth.values()) + 1)]
+        for gen, lo in ((g, lo) for g in gens for lo in range(0, len(g), width)):
+            group = gen[lo:lo + width]
             idx = [chains[ci][k] for ci in group]
             rows = []                   # (1, n) starts, in idx's order
+            src = {}                    # a first variant: its head's (index, x), converged
+            if k == 0:
+                for b in idx:
+                    if b in heads and last[chain_of[heads[b]]] is not None:
+                        src[b] = last[chain_of[heads[b]]]
             cold = [b for ci, b in zip(group, idx, strict=True)
-                    if last[ci] is None and b not in starts]
+                    if last[ci] is None and b not in starts and b not in src]
             guess = dict(zip(cold, _starts(P.select(cold), base), strict=True)) if cold else {}
             for ci, b in zip(group, idx, strict=True):
-                if last[ci] is not None:
-                    x, extra[b] = _neighbour_start(P, variants, *last[ci], b)
+                if last[ci] is not None or b in src:
+                    x, extra[b] = _neighbour_start(P, variants, *(src.get(b) or last[ci]), b)
                     rows.append(x)
                 elif b in starts:
                     rows.append(starts[b][0].to(P.skel.device, P.skel.dtype)[None])
@@ -394,7 +457,7 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
                        x0: torch.Tensor | None = None, settings: SolverSettings | None = None,
                        threads: int | None = None, on_chunk=None,
                        chains: list[list[int]] | None = None,
-                       starts: dict | None = None) -> Solution:
+                       starts: dict | None = None, heads: dict | None = None) -> Solution:
     """The batch's variants solved by `workers` CPU processes side by side.
 
     The batch is cut into contiguous chunks (`_chunks`); each worker solves one chunk after
@@ -417,7 +480,8 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     one variant at a time instead of chunks, each chain's first variant at the start and
     each later one as soon as its predecessor has ended, from that predecessor's solution
     (the last converged one of its chain, else the guess or solver.warm_start), a first
-    variant named in starts from its entry there.
+    variant named in starts from its entry there. heads (`solve_chains`): a first variant
+    named there waits for its head and starts from the head's solution where it converged.
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -443,7 +507,13 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
         raise ValueError("solve_in_processes: chains start from their predecessors' "
                          "solutions, not from a given x0")
     base = variants[0].config
-    chunks = _chunks(P.B, workers) if chains is None else [[c[0]] for c in chains]
+    heads = heads or {}
+    # with heads (`solve_chains`), a chain's first variant waits for its head to end
+    chunks = _chunks(P.B, workers) if chains is None else \
+        [[c[0]] for c in chains if c[0] not in heads]
+    children: dict = {}
+    for h, a in heads.items():
+        children.setdefault(a, []).append(h)
     workers = min(workers, len(chunks))
     nxt = {} if chains is None else {a: b for c in chains for a, b in zip(c[:-1], c[1:], strict=True)}
     last = {}           # chains: variant -> (index, x (1, n)) its chain's last converged
@@ -490,6 +560,15 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
                 on_chunk(idx, Solution(P.select(idx), replace(r, wall_time=wall),
                                        [variants[b] for b in idx], x0_chunk, wall,
                                        {j: extra[b] for j, b in enumerate(idx) if b in extra}))
+            if chains is not None:
+                a = idx[0]
+                for h in children.get(a, []):      # first variants that start from this one
+                    if r.status[0] == "converged":
+                        x, extra[h] = _neighbour_start(P, variants, a, r.x[:1], h)
+                        submit([h], x.cpu())
+                    else:
+                        extra[h] = {"started_from": _origin(base)}
+                        submit([h], None)
             if chains is not None and idx[0] in nxt:
                 a, b = idx[0], nxt[idx[0]]
                 good = (a, r.x[:1]) if r.status[0] == "converged" else last.get(a)

@@ -239,6 +239,11 @@ class SolverSection:
         that differ only along it form a chain in the order the sweep writes its values,
         and each starts from its predecessor's solution (`api.solve_chains`). Both are the
         API's, not the solver's.
+    continuation_heads: another sweep axis, or None (the default): with continuation set,
+        the chains' first variants also start from each other along this axis, from two
+        roots at its first and last values (`api.continuation_heads`), instead of each from
+        the guess. On the benchmark's 8 x 8 grid along the slope, heads along the stature
+        start 6 of the 8 first variants warm (docs/benchmark_notes.md).
     """
 
     method: str = "al"
@@ -282,6 +287,7 @@ class SolverSection:
     history: int = 30
     warm_start: Path | None = None
     continuation: str | None = None
+    continuation_heads: str | None = None
 
 
 @dataclass(frozen=True)
@@ -647,6 +653,7 @@ _SCHEMA: dict[str, Any] = {
         "history": _int(1),
         "warm_start": _warm_start,
         "continuation": _opt_str,
+        "continuation_heads": _opt_str,
     },
     "output": {
         "rate_hz": _num(gt=0, unit="Hz"),
@@ -883,6 +890,7 @@ def _build(data, ctx: _Ctx, *, path, default_name) -> RunConfig:
                  "cost.total_time prices it); remove the key or set it to null")
     sweep = _sweep(ctx, data.get("sweep"))
     _check_continuation(ctx, sections["solver"].continuation, sweep)
+    _check_continuation_heads(ctx, sections["solver"], sweep)
     return RunConfig(name=name, **sections, sweep=sweep, path=path, model_path=model_path)
 
 
@@ -898,6 +906,25 @@ def _check_continuation(ctx, axis, sweep: dict) -> None:
     if len(sweep[axis]) < 2:
         ctx.fail("solver.continuation", axis, f"sweep.{axis} has one value: there is no "
                  "neighbour to start from (use null)")
+
+
+def _check_continuation_heads(ctx, solver: SolverSection, sweep: dict) -> None:
+    axis = solver.continuation_heads
+    if axis is None:
+        return
+    key = "solver.continuation_heads"
+    if solver.continuation is None:
+        ctx.fail(key, axis, "needs solver.continuation: it links the first variants of the "
+                 "continuation's chains (or null)")
+    if axis == solver.continuation:
+        ctx.fail(key, axis, "must be another sweep axis than solver.continuation "
+                 f"({solver.continuation!r}), or null")
+    if axis not in sweep:
+        ctx.fail(key, axis, "must be one of the sweep's axes as written ("
+                 + ", ".join(sweep) + ") or null")
+    if len(sweep[axis]) < 2:
+        ctx.fail(key, axis, f"sweep.{axis} has one value: there is no neighbour to start "
+                 "from (use null)")
 
 
 def _check_workers(ctx, run: RunSection) -> None:
@@ -997,15 +1024,25 @@ def expand_variants(cfg: RunConfig) -> list[Variant]:
 
 
 def with_overrides(cfg: RunConfig, *, device=None, dtype=None, batch_size=None, workers=None,
-                   continuation=None, source="<command line>") -> RunConfig:
-    """cfg with CLI overrides of run.device / run.dtype / run.batch_size / run.workers and
-    solver.continuation ("none" or "null": off) (None = keep)."""
+                   continuation=None, continuation_heads=None,
+                   source="<command line>") -> RunConfig:
+    """cfg with CLI overrides of run.device / run.dtype / run.batch_size / run.workers,
+    solver.continuation and solver.continuation_heads ("none" or "null": off; turning the
+    continuation off turns its heads off too) (None = keep)."""
     ctx = _Ctx(source, None)
     if continuation is not None:
         axis = None if continuation in ("none", "null") else _opt_str(
             ctx, "solver.continuation", continuation)
         _check_continuation(ctx, axis, cfg.sweep)
-        cfg = replace(cfg, solver=replace(cfg.solver, continuation=axis))
+        heads = cfg.solver.continuation_heads if axis is not None else None
+        cfg = replace(cfg, solver=replace(cfg.solver, continuation=axis,
+                                          continuation_heads=heads))
+    if continuation_heads is not None:
+        axis = None if continuation_heads in ("none", "null") else _opt_str(
+            ctx, "solver.continuation_heads", continuation_heads)
+        cfg = replace(cfg, solver=replace(cfg.solver, continuation_heads=axis))
+    if continuation is not None or continuation_heads is not None:
+        _check_continuation_heads(ctx, cfg.solver, cfg.sweep)
     given = {"device": device, "dtype": dtype, "batch_size": batch_size, "workers": workers}
     values = {k: _SCHEMA["run"][k](ctx, f"run.{k}", v) for k, v in given.items() if v is not None}
     if not values:
