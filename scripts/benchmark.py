@@ -158,13 +158,15 @@ SOLVER_FLAGS = ("descent_target", "lm_factor", "lm_row_scale", "lm_damping_run")
 
 def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1, solver=None):
     """One batched solve from the initial guess, or along chains where the variants' configs
-    set solver.continuation (torchgait.api.solve_chains); returns a dict of its measurements.
+    set solver.continuation (torchgait.api.solve_chains; their first variants from each
+    other where solver.continuation_heads is set); returns a dict of its measurements.
     workers > 1: the batch on that many CPU processes (torchgait.api.solve_in_processes;
     the wall time includes starting them). solver: {setting: value} of SOLVER_FLAGS that
     replace the config's (a value None leaves the config's)."""
     from torchgait.api import (
         build_problem,
         continuation_chains,
+        continuation_heads,
         solve_chains,
         solve_in_processes,
         solve_phases,
@@ -180,9 +182,12 @@ def torchgait_solve(variants, dtype, device, max_evals, max_iter, workers=1, sol
     axis = variants[0].config.solver.continuation
     started = None
     if axis is not None and len(variants) > 1:
+        chains = continuation_chains(variants, axis)
+        by = variants[0].config.solver.continuation_heads
+        heads = None if by is None else continuation_heads(variants, chains, by)
         with PeakRSS(device) as mem:
-            sol = solve_chains(variants, continuation_chains(variants, axis), device=device,
-                               dtype=dtype, settings=s, workers=workers)
+            sol = solve_chains(variants, chains, device=device, dtype=dtype, settings=s,
+                               workers=workers, heads=heads)
         P, res = sol.problem, sol.result
         started = [sol.extra[b]["started_from"] for b in range(P.B)]
     elif workers > 1 and len(variants) > 1:
