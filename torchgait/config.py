@@ -243,7 +243,10 @@ class SolverSection:
         the chains' first variants also start from each other along this axis, from two
         roots at its first and last values (`api.continuation_heads`), instead of each from
         the guess. On the benchmark's 8 x 8 grid along the slope, heads along the stature
-        start 6 of the 8 first variants warm (docs/benchmark_notes.md).
+        start 6 of the 8 first variants warm: 0.87 to 0.89 of the time, costs 0.70 in
+        geometric mean; on its 4 x 4 grid (statures 0.1 m apart) one first variant took 297
+        iterations from its neighbour, 1.9 times the batch's time (docs/benchmark_notes.md):
+        it pays where the axis is finely sampled.
     """
 
     method: str = "al"
