@@ -479,7 +479,8 @@ def peer_per_gait(runs: list[dict], cold_share: float | None) -> float:
     """A peer's time per gait (s) from its runs: their mean; for a chain (runs that record
     started_from, cold_share the share of torchgait's variants that start from the guess,
     chains / B), cold_share x the mean of the runs from the guess + the rest x the mean of
-    those from a neighbour, so that the peer's mix of cold and warm starts is torchgait's."""
+    those from a neighbour, so that the peer's mix of cold and warm starts is torchgait's
+    (with solver.continuation_heads, cold_share counts the heads' roots only)."""
     cold = [r["wall_s"] for r in runs if r.get("started_from", _COLD) == _COLD]
     warm = [r["wall_s"] for r in runs if r.get("started_from", _COLD) != _COLD]
     if cold_share is None or not cold or not warm:

@@ -707,6 +707,37 @@ def test_chains_heads_start_from_each_other_in_generations(monkeypatch):
         api.solve_chains(variants, chains, workers=1, heads={0: 2, 2: 0})
 
 
+def test_chains_heads_keep_a_worker_per_chain_and_are_checked(monkeypatch):
+    """With heads only the roots start at once, but the pool is sized by the chains (a
+    head's children and the chains' later links keep every worker busy); heads without
+    chains, or naming other variants, are refused before any process starts."""
+    import concurrent.futures
+
+    from torchgait import api
+
+    cfg = {**TINY, "sweep": {"stature": [1.6, 1.7, 1.8, 1.9, 2.0], "slope": [0.0, 0.1]},
+           "solver": {"continuation": "slope"}}
+    variants = expand_variants(config_from_dict(cfg))
+    chains = api.continuation_chains(variants, "slope")
+    heads = api.continuation_heads(variants, chains, "stature")
+    sizes = []
+
+    class Pool:
+        def __init__(self, max_workers, **kw):
+            sizes.append(max_workers)
+            raise RuntimeError("no pool here")
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", Pool)
+    with pytest.raises(RuntimeError, match="no pool here"):
+        api.solve_in_processes(variants, 4, chains=chains, heads=heads, threads=1)
+    assert sizes == [4]                  # 5 chains, 2 roots: 4 workers, not 2
+    with pytest.raises(ValueError, match="give the chains too"):
+        api.solve_in_processes(variants, 2, heads=heads)
+    with pytest.raises(ValueError, match="first variants only"):
+        api.solve_in_processes(variants, 2, chains=chains, heads={1: 0})
+    assert sizes == [4]
+
+
 def test_chains_heads_on_two_workers_are_the_same_as_in_this_process():
     """The heads' schedule on two workers gives each variant the start and the bits it
     gets in this process (roots first, each head from its head)."""

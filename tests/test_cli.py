@@ -168,6 +168,27 @@ def test_solve_with_continuation_writes_every_variant_and_where_it_started(tmp_p
     assert "started_from" in rows[0].split(",") and rows[1].count("initial guess") == 1
 
 
+def test_solve_hands_the_chains_heads_to_solve_chains(tmp_path, capsys, monkeypatch):
+    """solver.continuation_heads reaches `torchgait solve`'s chains: solve_chains gets the
+    heads of the config's axis (a stand-in that stops the run there)."""
+    from torchgait import api
+
+    cfg = _tiny_config(tmp_path, "{gif: false, plots: false, usd: none}",
+                       "{slope: [0.0, 0.1], stature: [1.6, 1.7, 1.8]}",
+                       "{continuation: slope, continuation_heads: stature}")
+    given = {}
+
+    def stop(batch, chains, **kw):
+        given.update(kw, chains=chains, names=[v.name for v in batch])
+        raise ValueError("stopped here")
+
+    monkeypatch.setattr(api, "solve_chains", stop)
+    code, _, err = run(capsys, "solve", str(cfg), "--out", str(tmp_path / "h"))
+    assert code != 0 and "stopped here" in err
+    # chains [0, 3], [1, 4], [2, 5] (stature fastest); 1.7 m from 1.8 m
+    assert given["chains"] == [[0, 3], [1, 4], [2, 5]] and given["heads"] == {1: 2}
+
+
 def test_progress_shows_a_feasible_violation_below_one():
     assert _progress_worst({"worst_violation": 0.9985}) == "0.999x tol"
     assert _progress_worst({"worst_violation": 1.0004}) == "1x tol"

@@ -150,9 +150,10 @@ def continuation_heads(variants: list[Variant], chains: list[list[int]], axis: s
     """{first variant of a chain: the first variant of another chain it starts from} along
     the sweep axis `axis` (solver.continuation_heads): the chains' first variants that agree
     on every other axis, in the order given, start from each other, from two roots at the
-    ends (the first and the last value, so that two workers have work from the start), the
-    lower half from its lower neighbour and the upper half from its upper one. A root is
-    not a key."""
+    ends (the first and the last value, so that two workers have work from the start): the
+    i-th of m (0 < i < m - 1) from its lower neighbour where i < m // 2, else from its upper
+    one. The first variants of a group are then solved about m / 2 one after another. A
+    root is not a key."""
     groups: dict = {}
     for c in chains:
         v = variants[c[0]]
@@ -481,7 +482,8 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
     each later one as soon as its predecessor has ended, from that predecessor's solution
     (the last converged one of its chain, else the guess or solver.warm_start), a first
     variant named in starts from its entry there. heads (`solve_chains`): a first variant
-    named there waits for its head and starts from the head's solution where it converged.
+    named there waits for its head and starts from the head's solution where it converged,
+    else from the guess (or solver.warm_start).
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -507,14 +509,21 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
         raise ValueError("solve_in_processes: chains start from their predecessors' "
                          "solutions, not from a given x0")
     base = variants[0].config
-    heads = heads or {}
-    # with heads (`solve_chains`), a chain's first variant waits for its head to end
+    if heads and chains is None:
+        raise ValueError("solve_in_processes: heads link the first variants of chains; "
+                         "give the chains too")
+    # with heads (`solve_chains`), a chain's first variant waits for its head to end; a
+    # first variant with a start of its own does not
+    heads = {h: a for h, a in (heads or {}).items() if h not in (starts or {})}
+    if chains is not None:
+        _head_depths(heads, {c[0] for c in chains})        # only first variants, no cycle
     chunks = _chunks(P.B, workers) if chains is None else \
         [[c[0]] for c in chains if c[0] not in heads]
     children: dict = {}
     for h, a in heads.items():
         children.setdefault(a, []).append(h)
-    workers = min(workers, len(chunks))
+    # with chains, as many workers as chains can be busy at once, whatever starts first
+    workers = min(workers, len(chunks) if chains is None else len(chains))
     nxt = {} if chains is None else {a: b for c in chains for a, b in zip(c[:-1], c[1:], strict=True)}
     last = {}           # chains: variant -> (index, x (1, n)) its chain's last converged
     starts = starts or {}

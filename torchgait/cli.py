@@ -193,13 +193,15 @@ def _solve_batch_by_parts(cfg, batch, k, n_batches, rows, out_dir, args, tqdm, v
     chains of solver.continuation (`api.solve_chains`, the chains and their starts from
     `_chains_to_solve`): each variant is written as the part of the batch that holds it
     ends, so an interrupt keeps it. Returns an exit code on error, else None."""
-    from .api import solve_chains, solve_variants
+    from .api import continuation_heads, solve_chains, solve_variants
     from .model import ModelError
 
     try:
-        chains = starts = None
+        chains = starts = heads = None
         if cfg.solver.continuation is not None:
             chains, starts = _chains_to_solve(cfg, variants, batch, out_dir)
+            if cfg.solver.continuation_heads is not None:
+                heads = continuation_heads(batch, chains, cfg.solver.continuation_heads)
     except (ModelError, ValueError) as e:
         return _err(str(e))
     parts = []
@@ -229,7 +231,8 @@ def _solve_batch_by_parts(cfg, batch, k, n_batches, rows, out_dir, args, tqdm, v
 
     try:
         if chains is not None:
-            solve_chains(batch, chains, starts=starts, on_chunk=on_chunk, progress=progress)
+            solve_chains(batch, chains, starts=starts, on_chunk=on_chunk, progress=progress,
+                         heads=heads)
         else:
             solve_variants(batch, on_chunk=on_chunk)
     except (ModelError, ValueError) as e:
