@@ -695,6 +695,14 @@ def test_chains_heads_start_from_each_other_in_generations(monkeypatch):
     P, x = sol.problem, sol.result.x
     assert torch.equal(sol.x0[2], api.transfer_x(P.select([0]), x[:1], P.select([2]))[0])
     assert torch.equal(sol.x0[4], api.transfer_x(P.select([6]), x[6:7], P.select([4]))[0])
+    # a head with a start of its own keeps it, and its child still starts from it
+    batches.clear()
+    own = api.solve_chains(variants, chains, workers=1, heads=heads,
+                           starts={6: (sol.x0[6] + 0.25, "an earlier run")})
+    assert own.extra[6]["started_from"] == "an earlier run"
+    assert torch.equal(own.x0[6], sol.x0[6] + 0.25)
+    assert own.extra[4]["started_from"] == n[6]
+    assert batches[0] == [n[0], n[6], n[8]]          # 6 is a root now
     # through the config: solve_variants hands solve_chains the heads of its axis
     monkeypatch.undo()
     given = {}
@@ -761,6 +769,20 @@ def test_chains_heads_on_two_workers_are_the_same_as_in_this_process():
     assert one.extra[1]["started_from"] == variants[heads[1]].name
     assert torch.equal(two.x0, one.x0) and two.extra == one.extra
     assert torch.equal(two.result.x, one.result.x) and two.result.status == one.result.status
+    # a head that did not converge hands its child the guess, on the workers too
+    from dataclasses import replace
+
+    from torchgait.api import solver_settings
+
+    s = replace(solver_settings(variants[0].config), max_iter=2)
+    cut = solve_chains(variants, chains, workers=2, threads=1, heads=heads, settings=s)
+    assert "converged" not in cut.result.status
+    assert cut.extra[1]["started_from"] == "initial guess"
+    torch.set_num_threads(1)                 # the workers make their guesses on one thread
+    try:
+        assert torch.equal(cut.x0, initial_guess(cut.problem))
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_a_float32_transfer_of_durations_at_their_bound_is_finite():
