@@ -603,6 +603,21 @@ def test_a_chain_link_whose_predecessor_failed_starts_from_the_guess():
         solve_chains(variants, [[0, 2], [1, 3]], workers=1, starts={2: (sol.x0[2], "x")})
 
 
+def _stand_in_solve(batches: list, failing: str):
+    """A stand-in for api.solve_variants: x0 + 1, 'converged' but for the variant named
+    `failing`; each call's variant names appended to `batches`."""
+    from torchgait import api
+
+    def fake(vs, *, x0, **kw):
+        batches.append([v.name for v in vs])
+        P = api.build_problem(vs)
+        res = _result(P, x0 + 1.0, ["max_iter" if v.name == failing else "converged"
+                                    for v in vs])
+        return api.Solution(P, res, list(vs), x0, 0.0)
+
+    return fake
+
+
 def test_a_chain_goes_on_from_its_last_converged_variant(monkeypatch):
     """The bookkeeping of solve_chains in this process, with a stand-in solve (x0 + 1,
     'converged' but for the variant named): a link after a failed one starts from the last
@@ -616,14 +631,7 @@ def test_a_chain_goes_on_from_its_last_converged_variant(monkeypatch):
     failing = variants[1].name
     batches = []
 
-    def fake(vs, *, x0, **kw):
-        batches.append([v.name for v in vs])
-        P = api.build_problem(vs)
-        res = _result(P, x0 + 1.0, ["max_iter" if v.name == failing else "converged"
-                                    for v in vs])
-        return api.Solution(P, res, list(vs), x0, 0.0)
-
-    monkeypatch.setattr(api, "solve_variants", fake)
+    monkeypatch.setattr(api, "solve_variants", _stand_in_solve(batches, failing))
     P = api.build_problem(variants)
     head = initial_guess(P.select([3]))[0] + 0.5
     sol = api.solve_chains(variants, api.continuation_chains(variants, "slope"), workers=1,
@@ -675,14 +683,7 @@ def test_chains_heads_start_from_each_other_in_generations(monkeypatch):
     failing = variants[8].name                           # the root at 2.0 m
     batches = []
 
-    def fake(vs, *, x0, **kw):
-        batches.append([v.name for v in vs])
-        P = api.build_problem(vs)
-        res = _result(P, x0 + 1.0, ["max_iter" if v.name == failing else "converged"
-                                    for v in vs])
-        return api.Solution(P, res, list(vs), x0, 0.0)
-
-    monkeypatch.setattr(api, "solve_variants", fake)
+    monkeypatch.setattr(api, "solve_variants", _stand_in_solve(batches, failing))
     chains = api.continuation_chains(variants, "slope")
     heads = api.continuation_heads(variants, chains, "stature")
     assert heads == {2: 0, 4: 6, 6: 8}
