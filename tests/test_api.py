@@ -716,6 +716,37 @@ def test_chains_heads_start_from_each_other_in_generations(monkeypatch):
         api.solve_chains(variants, chains, workers=1, heads={0: 2, 2: 0})
 
 
+def test_chains_heads_generations_wider_than_the_batch_are_cut_into_batches(monkeypatch):
+    """A generation of the heads' tree wider than run.batch_size is solved in batches of at
+    most that many, in the generation's order, before the next generation: with
+    batch_size 1 every batch is one variant, in the order of the batches of 8, and every
+    variant starts as it does there."""
+    from torchgait import api
+
+    cfg = {**TINY, "sweep": {"stature": [1.6, 1.7, 1.8, 1.9, 2.0], "slope": [0.0, 0.1]},
+           "solver": {"continuation": "slope", "continuation_heads": "stature"}}
+    runs = {}
+    for width in (8, 1, 2):
+        variants = expand_variants(config_from_dict({**cfg, "run": {"batch_size": width}}))
+        batches = []
+        monkeypatch.setattr(api, "solve_variants",
+                            _stand_in_solve(batches, variants[8].name))
+        chains = api.continuation_chains(variants, "slope")
+        sol = api.solve_chains(variants, chains, workers=1,
+                               heads=api.continuation_heads(variants, chains, "stature"))
+        runs[width] = (batches, sol)
+    n = [v.name for v in variants]
+    wide, sol8 = runs[8]
+    assert wide == [[n[0], n[8]], [n[2], n[6]], [n[4]], [n[1], n[3], n[5], n[7], n[9]]]
+    assert runs[1][0] == [[b] for batch in wide for b in batch]
+    assert runs[2][0] == [[n[0], n[8]], [n[2], n[6]], [n[4]], [n[1], n[3]], [n[5], n[7]],
+                          [n[9]]]
+    for width in (1, 2):
+        sol = runs[width][1]
+        assert sol.extra == sol8.extra
+        assert torch.equal(sol.x0, sol8.x0) and torch.equal(sol.result.x, sol8.result.x)
+
+
 def test_chains_heads_keep_a_worker_per_chain_and_are_checked(monkeypatch):
     """With heads only the roots start at once, but the pool is sized by the chains (a
     head's children and the chains' later links keep every worker busy); heads without
