@@ -100,6 +100,66 @@ def test_envelope_cholesky_is_the_cholesky_factor(block):
     assert torch.equal(A, _banded(n, 4, dense_rows=(60, 89), isolated=(10, 11, 40)))  # input kept
 
 
+@pytest.mark.parametrize("block", [1, 3, 8, 32, 200])
+def test_envelope_solve_is_the_dense_triangular_solves(block):
+    """The block rows' substitutions within the envelope solve (L L^T) x = b as the two
+    dense triangular solves do (`_cho_solve`) to rounding: for one, several and no
+    right-hand sides, given row-major or as the transpose of rows (the active-set step's
+    U.t()), with dense and isolated rows; b is left as it was."""
+    if ev._torch_solve() is None or ev._torch_blas() is None:
+        pytest.skip("this torch's CPU library does not export dtrsm, dgemm and dpotrf")
+    n = 90
+    A = _banded(n, 4, dense_rows=(60, 89), isolated=(10, 11, 40))
+    plan = ev.EnvelopePlan(A != 0, block=block)
+    damp = torch.linspace(0.0, 2.0, n, dtype=torch.float64)
+    L, info = ev.envelope_cholesky(A, damp, plan)
+    assert info == 0
+    g = torch.Generator().manual_seed(3)
+    for b in (torch.randn(n, 1, generator=g, dtype=torch.float64),
+              torch.randn(n, 7, generator=g, dtype=torch.float64),
+              torch.randn(5, n, generator=g, dtype=torch.float64).t(),
+              torch.zeros(n, 0, dtype=torch.float64)):
+        kept = b.clone()
+        got = ev.envelope_solve(b, L, plan)
+        assert got.shape == b.shape and torch.equal(b, kept)
+        want = gn._cho_solve(b, L)
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close((A + torch.diag(damp)) @ got, b, rtol=1e-10, atol=1e-10)
+    # a dense factor of the same matrix (no envelope structure in its layout) is solved alike
+    Ld, _ = gn.damped_cholesky(A, damp)
+    b = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(ev.envelope_solve(b, Ld, plan), gn._cho_solve(b, Ld),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_envelope_solve_falls_back_to_the_dense_solves(monkeypatch):
+    """In float32, for a factor in torch's own layout (row-major lower), for another size
+    than the plan's, with ENVELOPE_SOLVES off, or without the BLAS routines, it is
+    `_cho_solve`, to the bit."""
+    A = _banded(20, 2)
+    plan = ev.EnvelopePlan(A != 0, block=4)
+    damp = torch.full((20,), 0.5, dtype=torch.float64)
+    b = torch.randn(20, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    L32, _ = ev.envelope_cholesky(A.float(), damp.float(), plan)
+    assert torch.equal(ev.envelope_solve(b.float(), L32, plan), gn._cho_solve(b.float(), L32))
+    Lt = torch.linalg.cholesky(A + torch.diag(damp)).contiguous()      # row-major
+    assert not Lt.mT.is_contiguous()
+    assert torch.equal(ev.envelope_solve(b, Lt, plan), gn._cho_solve(b, Lt))
+    other = ev.EnvelopePlan(_banded(21, 2) != 0, block=4)
+    L, _ = ev.envelope_cholesky(A, damp, plan)
+    assert torch.equal(ev.envelope_solve(b, L, other), gn._cho_solve(b, L))
+    calls = []
+    monkeypatch.setattr(ev, "_torch_solve", lambda: lambda M, Y, p: calls.append(p))
+    ev.envelope_solve(b, L, plan)
+    assert calls == [plan]                     # the blocked solves where they apply
+    monkeypatch.setattr(ev, "ENVELOPE_SOLVES", False)
+    assert torch.equal(ev.envelope_solve(b, L, plan), gn._cho_solve(b, L))
+    assert calls == [plan]
+    monkeypatch.setattr(ev, "ENVELOPE_SOLVES", True)
+    monkeypatch.setattr(ev, "_torch_solve", lambda: None)
+    assert torch.equal(ev.envelope_solve(b, L, plan), gn._cho_solve(b, L))
+
+
 def test_envelope_cholesky_falls_back_to_the_dense_factor(monkeypatch):
     """In float32, or without the BLAS routines, it is `damped_cholesky` of the same matrix."""
     A = _banded(20, 2)
@@ -148,13 +208,17 @@ def test_the_lm_in_the_factors_order_takes_the_same_steps(skel):
     for sweeps in (1, 20):
         dense = gn._LSQ.active_set_step(J, F, always, JtJ, g, damp, sweeps, order=lsq.t_order)
         env = lsq.to_x(gn._LSQ.active_set_step(Jo, F, always, JtJo, go, damp[perm], sweeps,
-                                               order=lsq.lm_order, factor=lsq.factor))
+                                               order=lsq.lm_order, factor=lsq.factor,
+                                               solve=lsq.solve))
         if sweeps == 1:     # the Gauss-Newton step: one factorisation, two triangular solves
             torch.testing.assert_close(env, dense, rtol=0, atol=1e-10 * dense.abs().max())
         else:
             # the sweeps' small updates of a matrix whose condition number is 5e19 move the
-            # step by 2e-6 of its largest entry (either way), at the same model value
+            # step by 2e-6 of its largest entry (either way), at the same model value: within
+            # 1e-10 of the decrease from m(0) (the triangular solves within the envelope end
+            # 4e-8 of m above the dense ones, 1e-11 of the decrease)
             assert float((env - dense).abs().max()) < 1e-4 * float(dense.abs().max())
-            assert abs(float(model(env) - model(dense))) < 1e-8 * float(model(dense))
+            drop = float(model(torch.zeros_like(dense)) - model(dense))
+            assert abs(float(model(env) - model(dense))) < 1e-10 * drop
     dense_lsq = gn._LSQ(lsq.P, SolverSettings(lm_factor="dense"))
     assert dense_lsq._ordering() is None and dense_lsq.ordered(J) is J

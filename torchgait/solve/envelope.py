@@ -39,6 +39,10 @@ import torch
 # better
 BLOCK = 64
 
+# the LM's triangular solves with an envelope factor within its block rows (`envelope_solve`);
+# False: the dense solves of the whole triangle (`gauss_newton._cho_solve`)
+ENVELOPE_SOLVES = True
+
 
 def _neighbours(adjacency: torch.Tensor) -> list[list[int]]:
     A = adjacency.detach().to("cpu", torch.bool).clone()
@@ -180,6 +184,38 @@ def envelope_cholesky(A: torch.Tensor, damp: torch.Tensor, plan: EnvelopePlan
     return M.mT, blas(M, plan.blocks)
 
 
+def envelope_solve(b: torch.Tensor, L: torch.Tensor, plan: EnvelopePlan) -> torch.Tensor:
+    """(L L^T)^-1 b for a factor L that `envelope_cholesky` (or `damped_cholesky`) gave of
+    a matrix within plan's pattern: b (n, k), L (n, n) -> (n, k), by two blocked triangular
+    solves that read L's block rows within their envelope only (`_torch_solve`).
+
+    `_cho_solve`'s two dense triangular solves read the whole triangle (6.6 MB at the level
+    walk's n = 1282) for every right-hand side set; within the envelope, in the plan's
+    blocks of 64 rows, they read 0.45 of it. On factors of a chain of the B = 64 sweep, one
+    thread, medians of 60 alternating: 0.80 of the dense solves' time for one right-hand
+    side, 0.56 to 0.73 for 2 to 4, 0.51 for 10; equal to them to rounding (a relative
+    difference of about 1e-16), not to the bit, so the solver's paths move. On four 4 x 4
+    grids of slopes x statures that no setting was chosen on (chains along the slope, two
+    workers): 0.82 of the dense solves' time and 0.91 of their variant-iterations, at costs
+    0.97 of theirs in geometric mean (docs/benchmark_notes.md). Where the routines are not
+    at hand (CUDA, float32, a factor in another layout, a torch whose library does not
+    export them), or with ENVELOPE_SOLVES False (the paths of the dense solves, as before
+    this function), it is `_cho_solve`."""
+    from .gauss_newton import _cho_solve
+
+    cpu64 = L.device.type == "cpu" and L.dtype == torch.float64
+    solve = _torch_solve() if ENVELOPE_SOLVES and cpu64 else None
+    n = L.shape[0]
+    if (solve is None or b.dtype != L.dtype or b.device != L.device or n != plan.n
+            or not L.mT.is_contiguous() or b.shape[0] != n):
+        return _cho_solve(b, L)
+    # the right-hand sides column-major (k rows of n in a row-major array), solved in place
+    Y = torch.empty(b.shape[1], n, dtype=b.dtype, device=b.device).copy_(b.mT)
+    if b.shape[1]:
+        solve(L.mT, Y, plan)
+    return Y.mT
+
+
 def torch_cpu_routines(*names: str) -> tuple | None:
     """The Fortran BLAS / LAPACK routines `names` (e.g. "dpotrf_") from torch's own CPU
     library (the MKL it links statically), as ctypes functions returning nothing; None on a
@@ -252,3 +288,72 @@ def _torch_blas():
                                                          rtol=1e-12, atol=1e-12):
         return None
     return factor
+
+
+@functools.cache
+def _torch_solve():
+    """f(M, Y, plan): the forward and back substitutions with the column-major lower factor
+    L held in the contiguous float64 (n, n) M (`envelope_cholesky`'s layout), in place on
+    the k column-major right-hand sides Y (k, n), block row by block row of plan: dgemm and
+    dtrsm from torch's CPU library. None where they are not exported or do not solve a test
+    system to rounding.
+
+        forward,  blocks in order:    y_i -= L[i0:i1, lo:i0] y[lo:i0];  y_i = L_ii^-1 y_i
+        backward, blocks reversed:    y_i = L_ii^-T y_i;  y[lo:i0] -= L[i0:i1, lo:i0]^T y_i
+
+    (y_i the rows i0:i1), exact within the envelope: L's block row i0:i1 is zero left of
+    column lo."""
+    routines = torch_cpu_routines("dtrsm_", "dgemm_")
+    if routines is None:
+        return None
+    trsm, gemm = routines
+    ref, V = ctypes.byref, ctypes.c_void_p
+    L, N, T = (ctypes.c_char_p(c) for c in (b"L", b"N", b"T"))
+    one, minus = ref(ctypes.c_double(1.0)), ref(ctypes.c_double(-1.0))
+
+    def args(plan: EnvelopePlan) -> list:
+        # per block: rows, envelope width (None: none left of the block), and the byte
+        # offsets of L[i0, i0], L[i0, lo] (column-major) and of rows lo and i0 in a column
+        cached = getattr(plan, "_solve_args", None)
+        if cached is None:
+            n = plan.n
+            cached = [(ref(ctypes.c_int64(i1 - i0)),
+                       ref(ctypes.c_int64(i0 - lo)) if lo < i0 else None,
+                       8 * (i0 + i0 * n), 8 * (i0 + lo * n), 8 * lo, 8 * i0)
+                      for i0, i1, lo in plan.blocks]
+            plan._solve_args = cached
+        return cached
+
+    def solve(M: torch.Tensor, Y: torch.Tensor, plan: EnvelopePlan) -> None:
+        n, k = M.shape[0], Y.shape[0]
+        base, y = M.data_ptr(), Y.data_ptr()
+        ld, kk = ref(ctypes.c_int64(n)), ref(ctypes.c_int64(k))
+        blocks = args(plan)
+        for b, w, diag, left, y_lo, y_i in blocks:
+            if w is not None:
+                gemm(N, N, b, kk, w, minus, V(base + left), ld, V(y + y_lo), ld, one,
+                     V(y + y_i), ld)
+            trsm(L, L, N, N, b, kk, one, V(base + diag), ld, V(y + y_i), ld)
+        for b, w, diag, left, y_lo, y_i in reversed(blocks):
+            trsm(L, L, T, N, b, kk, one, V(base + diag), ld, V(y + y_i), ld)
+            if w is not None:
+                gemm(T, N, w, kk, b, minus, V(base + left), ld, V(y + y_i), ld, one,
+                     V(y + y_lo), ld)
+
+    # the test matrix of `_torch_blas`, its dense factor, 3 blocks
+    g = torch.Generator().manual_seed(0)
+    n = 11
+    i = torch.arange(n)
+    pat = ((i[:, None] - i[None]).abs() <= 3) | (i[:, None] == n - 1) | (i[None] == n - 1)
+    X = torch.randn(n, n, dtype=torch.float64, generator=g) * pat
+    S = torch.triu(X, 1)
+    S = S + S.T
+    S = S + torch.diag(S.abs().sum(1) + 1.0)
+    plan = EnvelopePlan(S != 0, block=4)
+    Lf = torch.linalg.cholesky(S)
+    rhs = torch.randn(n, 2, dtype=torch.float64, generator=g)
+    Y = rhs.mT.contiguous()
+    solve(Lf.mT.contiguous(), Y, plan)
+    if not torch.allclose(Y.mT, torch.cholesky_solve(rhs, Lf), rtol=1e-12, atol=1e-12):
+        return None
+    return solve

@@ -42,7 +42,13 @@ import torch
 from .. import cache
 from ..gait.problem import COST_TERMS, cat_evaluations, cat_variants, take_evaluation, take_variants
 from .coloring import greedy_coloring
-from .envelope import EnvelopePlan, envelope_cholesky, envelope_order, torch_cpu_routines
+from .envelope import (
+    EnvelopePlan,
+    envelope_cholesky,
+    envelope_order,
+    envelope_solve,
+    torch_cpu_routines,
+)
 from .jacobian import compressed_jacobian
 from .penalty import SolveResult, SolverSettings, _Merit, _result, _State
 from .sparse_blas import normal_matrix
@@ -562,6 +568,14 @@ class _LSQ:
             return damped_cholesky(JtJ, damp)
         return envelope_cholesky(JtJ, damp, o["plan"])
 
+    def solve(self, b: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
+        """(L L^T)^-1 b for a factor L that `factor` gave: b (n, k) -> (n, k), by
+        `envelope_solve` within the factor's envelope, or `_cho_solve`."""
+        o = self._ordering()
+        if o is None:
+            return _cho_solve(b, L)
+        return envelope_solve(b, L, o["plan"])
+
     def jacobian(self, sub, x, lam, rho, clamp: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """F (B, M) and the dense J (B, M, n) at x (B, n): `sparse_jacobian` made dense."""
         F, Js = self.sparse_jacobian(sub, x, lam, rho, clamp)
@@ -693,7 +707,8 @@ class _LSQ:
 
     @staticmethod
     def active_set_step(Js, F, always, JtJ, g, damp, max_sweeps: int, low_rank: int = 256,
-                        Jcsr=None, order=None, factor=None, start=None, sets: list | None = None):
+                        Jcsr=None, order=None, factor=None, start=None, sets: list | None = None,
+                        solve=None):
         """The minimiser of the damped piecewise-quadratic model
             m(dx) = 0.5 |[F + J dx]_A(dx)|^2 + 0.5 dx^T diag(damp) dx,
         A(dx) = always-active rows and the inequality rows with F + J dx > 0, by semismooth
@@ -733,7 +748,8 @@ class _LSQ:
         (M,) bool; JtJ (n, n), g (n,): the normal equations of the rows active at dx = 0;
         damp: (n,). max_sweeps 1: the plain Gauss-Newton step of the rows active at 0.
         factor: f(JtJ, damp) -> (L, info), the factorisation (`_LSQ.factor`; None:
-        `damped_cholesky`). Returns dx (n,); zeros when the matrix is not positive definite.
+        `damped_cholesky`); solve: f(b, L) -> (L L^T)^-1 b for its factors (`_LSQ.solve`;
+        None: `_cho_solve`). Returns dx (n,); zeros when the matrix is not positive definite.
 
         start: None, or (M,) bool, a guess of the minimiser's active set (the set where the
         last step of the same variant ended, `solve_batch_lm`): the first sweep takes the
@@ -744,13 +760,14 @@ class _LSQ:
         gets the active set A(dx) of the returned step appended.
         """
         factor = damped_cholesky if factor is None else factor
+        cho = _cho_solve if solve is None else solve
         if Jcsr is None:
             Jcsr = Js.to_sparse_csr()
         base = always | (F > 0)
         L, info = factor(JtJ, damp)
         if info != 0:
             return torch.zeros_like(g)
-        y0 = _cho_solve(g[:, None], L)[:, 0]                # A0^-1 g
+        y0 = cho(g[:, None], L)[:, 0]                # A0^-1 g
         step = -y0
         if max_sweeps <= 1:
             if sets is not None:
@@ -765,7 +782,7 @@ class _LSQ:
             rows = (start != base).nonzero().flatten()
             if rows.numel() <= low_rank:
                 U = _csr_rows(Jcsr, rows)
-                Z = _cho_solve(U.t(), L)
+                Z = cho(U.t(), L)
                 newton = _woodbury_newton(U, Z, start[rows], F[rows], y0)
                 if newton is not None:
                     pos[rows] = torch.arange(rows.numel(), device=F.device)
@@ -803,7 +820,7 @@ class _LSQ:
                     pos[fresh] = torch.arange(Uc.shape[0], Uc.shape[0] + fresh.numel(),
                                               device=F.device)
                     Uc = torch.cat([Uc, Uf])
-                    Zc = torch.cat([Zc, _cho_solve(Uf.t(), L)], 1)
+                    Zc = torch.cat([Zc, cho(Uf.t(), L)], 1)
                 at = pos[rows]
                 newton = _woodbury_newton(Uc[at], Zc[:, at], piece[rows], F[rows], y0)
                 if newton is not None:
@@ -816,7 +833,7 @@ class _LSQ:
             L, info = factor(JtJ, damp)
             if info != 0:
                 return done(dx, r)
-            y0 = _cho_solve(g[:, None], L)[:, 0]
+            y0 = cho(g[:, None], L)[:, 0]
             step = -y0
             pos.fill_(-1)
             Uc, Zc = F.new_zeros(0, n), F.new_zeros(n, 0)
@@ -1050,7 +1067,7 @@ def cost_tangent_steps(problem, x: torch.Tensor, settings: SolverSettings,
                                                                 device=x.device),
                               "geometric")[0]
             L, info = lsq.factor(JtJ, s.descent_mu * D)
-            steps.append(-_cho_solve(g[:, None], L)[:, 0] if info == 0
+            steps.append(-lsq.solve(g[:, None], L)[:, 0] if info == 0
                          else torch.zeros_like(g))
         return lsq.to_x(torch.stack(steps)).to(x.dtype)
 
@@ -1138,7 +1155,7 @@ def _geodesic(lsq, sub, x, v, Fu, Js, always, JtJ, damp, lam, rho, todo, alpha, 
         if info != 0 or not bool(torch.isfinite(fvv).all()):
             continue
         rhs = torch.sparse.mm(Js[b].t(), (fvv * active0)[:, None])
-        a = -_cho_solve(rhs, L)[:, 0]
+        a = -lsq.solve(rhs, L)[:, 0]
         sd = damp[b].clamp(min=0).sqrt()
         ratio = 2 * float((sd * a).norm()) / max(float((sd * v[b]).norm()), 1e-300)
         if ratio <= alpha:
@@ -1327,7 +1344,7 @@ def solve_batch_lm(problem, x0: torch.Tensor, settings: SolverSettings | None = 
                 sets = [] if active_set and s.lm_warm_set else None
                 steps.append(lsq.active_set_step(
                     Js[b], Fu[b], always, JtJ[b], g[b, :, 0], m[b] * D[b], sweeps,
-                    Jcsr=Jcsr[b], order=lsq.lm_order, factor=lsq.factor,
+                    Jcsr=Jcsr[b], order=lsq.lm_order, factor=lsq.factor, solve=lsq.solve,
                     start=last_set[idx[b]] if sets is not None else None, sets=sets))
                 if sets:
                     last_set[idx[b]] = sets[-1]
