@@ -106,8 +106,11 @@ def test_envelope_solve_is_the_dense_triangular_solves(block):
     dense triangular solves do (`_cho_solve`) to rounding: for one, several and no
     right-hand sides, given row-major or as the transpose of rows (the active-set step's
     U.t()), with dense and isolated rows; b is left as it was."""
-    if ev._torch_solve() is None or ev._torch_blas() is None:
+    if ev.torch_cpu_routines("dtrsm_", "dgemm_", "dpotrf_") is None:
         pytest.skip("this torch's CPU library does not export dtrsm, dgemm and dpotrf")
+    # where the routines are there, their own checks must pass (a broken solve would
+    # otherwise turn itself off and these comparisons test the dense solves)
+    assert ev._torch_blas() is not None and ev._torch_solve() is not None
     n = 90
     A = _banded(n, 4, dense_rows=(60, 89), isolated=(10, 11, 40))
     plan = ev.EnvelopePlan(A != 0, block=block)
@@ -130,6 +133,15 @@ def test_envelope_solve_is_the_dense_triangular_solves(block):
     b = torch.randn(n, 3, generator=g, dtype=torch.float64)
     torch.testing.assert_close(ev.envelope_solve(b, Ld, plan), gn._cho_solve(b, Ld),
                                rtol=1e-12, atol=1e-12)
+    # a plan that has solved still pickles (the disk cache and worker processes may carry
+    # one), and right-hand sides that require grad take the dense solves, which autograd sees
+    import pickle
+    assert pickle.loads(pickle.dumps(plan)).blocks == plan.blocks
+    bg = b.clone().requires_grad_()
+    ev.envelope_solve(bg, L, plan).sum().backward()
+    bd = b.clone().requires_grad_()
+    gn._cho_solve(bd, L).sum().backward()
+    assert torch.equal(bg.grad, bd.grad)
 
 
 def test_envelope_solve_falls_back_to_the_dense_solves(monkeypatch):

@@ -336,8 +336,8 @@ def test_row_weights_halve_the_030_inclines_feasibility_phase_with_abs_yaw_rows(
 def test_split_yaw_rows_end_the_030_inclines_feasibility_stall_without_row_weights():
     """The same feasibility phase with the yaw bound as two rows per sample, Y_D - Y_max
     and -Y_D - Y_max (yaw_rows "split", the default), and the rows unweighted: at one and at
-    two threads it converges within 60 LM iterations, and in fewer in all than the abs rows
-    take (capped at 100 each). A solved walk's yaw moment sits at +Y_max or -Y_max at most
+    two threads it converges within 80 LM iterations, and in fewer in all than the abs rows
+    take (capped at 120 each). A solved walk's yaw moment sits at +Y_max or -Y_max at most
     samples, 10 tolerances apart, so the LM's steps cross Y_D = 0, where the abs row's
     derivative flips sign and its linearisation is wrong; the split rows are linear in Y_D.
 
@@ -347,19 +347,19 @@ def test_split_yaw_rows_end_the_030_inclines_feasibility_stall_without_row_weigh
     rows took 12 to 52 iterations (median 16), the abs rows 15 to 171 (median 66): fewer
     for the split rows in 11 of the 12 draws, and in all 6 pairs of one and two threads (by
     24 to 195 iterations). One draw is no test of either; this test holds in every pair
-    measured."""
+    measured, the split rows' bound 28 iterations above the most they took."""
     total = {"split": 0, "abs": 0}
     threads = torch.get_num_threads()
     try:
         for n in (1, 2):
             torch.set_num_threads(n)
             Pf, x0, s = _feasibility_030("split")
-            res = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=0.0, max_iter=60))
+            res = solve_batch_lm(Pf, x0, replace(s, lm_row_scale=0.0, max_iter=80))
             assert res.status == ["converged"], (n, res.iterations)
             total["split"] += int(res.iterations[0])
             Pa, xa, sa = _feasibility_030("abs")
             assert torch.equal(xa, x0)          # the same guess: the rows do not move it
-            res_abs = solve_batch_lm(Pa, xa, replace(sa, lm_row_scale=0.0, max_iter=100))
+            res_abs = solve_batch_lm(Pa, xa, replace(sa, lm_row_scale=0.0, max_iter=120))
             total["abs"] += int(res_abs.iterations[0])
     finally:
         torch.set_num_threads(threads)

@@ -191,7 +191,7 @@ def envelope_solve(b: torch.Tensor, L: torch.Tensor, plan: EnvelopePlan) -> torc
 
     `_cho_solve`'s two dense triangular solves read the whole triangle (6.6 MB at the level
     walk's n = 1282) for every right-hand side set; within the envelope, in the plan's
-    blocks of 64 rows, they read 0.45 of it. On factors of a chain of the B = 64 sweep, one
+    blocks of 64 rows, they read about 0.40 of it. On factors of a chain of the B = 64 sweep, one
     thread, medians of 60 alternating: 0.80 of the dense solves' time for one right-hand
     side, 0.56 to 0.73 for 2 to 4, 0.51 for 10; equal to them to rounding (a relative
     difference of about 1e-16), not to the bit, so the solver's paths move. On four 4 x 4
@@ -200,14 +200,18 @@ def envelope_solve(b: torch.Tensor, L: torch.Tensor, plan: EnvelopePlan) -> torc
     0.97 of theirs in geometric mean (docs/benchmark_notes.md). Where the routines are not
     at hand (CUDA, float32, a factor in another layout, a torch whose library does not
     export them), or with ENVELOPE_SOLVES False (the paths of the dense solves, as before
-    this function), it is `_cho_solve`."""
+    this function), or where b or L requires grad (the blocked solves write in place, which
+    autograd does not see), it is `_cho_solve`. The result is column-major, a view of a
+    (k, n) array; the factor must be of a matrix within plan's pattern (a factor of one with
+    entries outside it is not solved right, and nothing here checks it)."""
     from .gauss_newton import _cho_solve
 
     cpu64 = L.device.type == "cpu" and L.dtype == torch.float64
     solve = _torch_solve() if ENVELOPE_SOLVES and cpu64 else None
     n = L.shape[0]
     if (solve is None or b.dtype != L.dtype or b.device != L.device or n != plan.n
-            or not L.mT.is_contiguous() or b.shape[0] != n):
+            or not L.mT.is_contiguous() or b.shape[0] != n
+            or (torch.is_grad_enabled() and (b.requires_grad or L.requires_grad))):
         return _cho_solve(b, L)
     # the right-hand sides column-major (k rows of n in a row-major array), solved in place
     Y = torch.empty(b.shape[1], n, dtype=b.dtype, device=b.device).copy_(b.mT)
@@ -234,6 +238,20 @@ def torch_cpu_routines(*names: str) -> tuple | None:
             f.restype = None
         return fs
     return None
+
+
+def _test_matrix() -> tuple[torch.Tensor, EnvelopePlan]:
+    """The routines' check: an (11, 11) symmetric positive definite float64 matrix with an
+    envelope (a band of half width 3 plus a dense last row) and its plan in blocks of 4."""
+    g = torch.Generator().manual_seed(0)
+    n = 11
+    i = torch.arange(n)
+    pat = ((i[:, None] - i[None]).abs() <= 3) | (i[:, None] == n - 1) | (i[None] == n - 1)
+    X = torch.randn(n, n, dtype=torch.float64, generator=g) * pat
+    S = torch.triu(X, 1)
+    S = S + S.T
+    S = S + torch.diag(S.abs().sum(1) + 1.0)      # diagonally dominant: positive definite
+    return S, EnvelopePlan(S != 0, block=4)
 
 
 @functools.cache
@@ -272,16 +290,7 @@ def _torch_blas():
                 return int(info.value) + i0
         return 0
 
-    # a test matrix with an envelope: a band of half width 3 plus a dense last row, 3 blocks
-    g = torch.Generator().manual_seed(0)
-    n = 11
-    i = torch.arange(n)
-    pat = ((i[:, None] - i[None]).abs() <= 3) | (i[:, None] == n - 1) | (i[None] == n - 1)
-    X = torch.randn(n, n, dtype=torch.float64, generator=g) * pat
-    S = torch.triu(X, 1)
-    S = S + S.T
-    S = S + torch.diag(S.abs().sum(1) + 1.0)      # diagonally dominant: positive definite
-    plan = EnvelopePlan(S != 0, block=4)
+    S, plan = _test_matrix()
     M = S.clone()
     if factor(M, plan.blocks) != 0 or not torch.allclose(torch.tril(M.mT),
                                                          torch.linalg.cholesky(S),
@@ -307,51 +316,34 @@ def _torch_solve():
     if routines is None:
         return None
     trsm, gemm = routines
-    ref, V = ctypes.byref, ctypes.c_void_p
-    L, N, T = (ctypes.c_char_p(c) for c in (b"L", b"N", b"T"))
+    ref, V, I64 = ctypes.byref, ctypes.c_void_p, ctypes.c_int64
+    LOW, N, T = (ctypes.c_char_p(c) for c in (b"L", b"N", b"T"))
     one, minus = ref(ctypes.c_double(1.0)), ref(ctypes.c_double(-1.0))
-
-    def args(plan: EnvelopePlan) -> list:
-        # per block: rows, envelope width (None: none left of the block), and the byte
-        # offsets of L[i0, i0], L[i0, lo] (column-major) and of rows lo and i0 in a column
-        cached = getattr(plan, "_solve_args", None)
-        if cached is None:
-            n = plan.n
-            cached = [(ref(ctypes.c_int64(i1 - i0)),
-                       ref(ctypes.c_int64(i0 - lo)) if lo < i0 else None,
-                       8 * (i0 + i0 * n), 8 * (i0 + lo * n), 8 * lo, 8 * i0)
-                      for i0, i1, lo in plan.blocks]
-            plan._solve_args = cached
-        return cached
 
     def solve(M: torch.Tensor, Y: torch.Tensor, plan: EnvelopePlan) -> None:
         n, k = M.shape[0], Y.shape[0]
         base, y = M.data_ptr(), Y.data_ptr()
-        ld, kk = ref(ctypes.c_int64(n)), ref(ctypes.c_int64(k))
-        blocks = args(plan)
+        ld, kk = ref(I64(n)), ref(I64(k))
+        # per block: its rows, its envelope's width left of it (0: none), the byte offsets
+        # of L[i0, i0] and L[i0, lo] (column-major) and of rows lo and i0 in a column
+        blocks = [(ref(I64(i1 - i0)), i0 - lo, 8 * (i0 + i0 * n), 8 * (i0 + lo * n), 8 * lo,
+                   8 * i0) for i0, i1, lo in plan.blocks]
         for b, w, diag, left, y_lo, y_i in blocks:
-            if w is not None:
-                gemm(N, N, b, kk, w, minus, V(base + left), ld, V(y + y_lo), ld, one,
-                     V(y + y_i), ld)
-            trsm(L, L, N, N, b, kk, one, V(base + diag), ld, V(y + y_i), ld)
+            if w:
+                gemm(N, N, b, kk, ref(I64(w)), minus, V(base + left), ld, V(y + y_lo), ld,
+                     one, V(y + y_i), ld)
+            trsm(LOW, LOW, N, N, b, kk, one, V(base + diag), ld, V(y + y_i), ld)
         for b, w, diag, left, y_lo, y_i in reversed(blocks):
-            trsm(L, L, T, N, b, kk, one, V(base + diag), ld, V(y + y_i), ld)
-            if w is not None:
-                gemm(T, N, w, kk, b, minus, V(base + left), ld, V(y + y_i), ld, one,
-                     V(y + y_lo), ld)
+            trsm(LOW, LOW, T, N, b, kk, one, V(base + diag), ld, V(y + y_i), ld)
+            if w:
+                gemm(T, N, ref(I64(w)), kk, b, minus, V(base + left), ld, V(y + y_i), ld,
+                     one, V(y + y_lo), ld)
 
-    # the test matrix of `_torch_blas`, its dense factor, 3 blocks
-    g = torch.Generator().manual_seed(0)
-    n = 11
-    i = torch.arange(n)
-    pat = ((i[:, None] - i[None]).abs() <= 3) | (i[:, None] == n - 1) | (i[None] == n - 1)
-    X = torch.randn(n, n, dtype=torch.float64, generator=g) * pat
-    S = torch.triu(X, 1)
-    S = S + S.T
-    S = S + torch.diag(S.abs().sum(1) + 1.0)
-    plan = EnvelopePlan(S != 0, block=4)
+    # the test matrix's dense factor, 3 blocks
+    S, plan = _test_matrix()
     Lf = torch.linalg.cholesky(S)
-    rhs = torch.randn(n, 2, dtype=torch.float64, generator=g)
+    rhs = torch.randn(S.shape[0], 2, dtype=torch.float64,
+                      generator=torch.Generator().manual_seed(1))
     Y = rhs.mT.contiguous()
     solve(Lf.mT.contiguous(), Y, plan)
     if not torch.allclose(Y.mT, torch.cholesky_solve(rhs, Lf), rtol=1e-12, atol=1e-12):

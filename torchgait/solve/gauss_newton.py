@@ -748,7 +748,8 @@ class _LSQ:
         (M,) bool; JtJ (n, n), g (n,): the normal equations of the rows active at dx = 0;
         damp: (n,). max_sweeps 1: the plain Gauss-Newton step of the rows active at 0.
         factor: f(JtJ, damp) -> (L, info), the factorisation (`_LSQ.factor`; None:
-        `damped_cholesky`); solve: f(b, L) -> (L L^T)^-1 b for its factors (`_LSQ.solve`;
+        `damped_cholesky`); solve: f(b, L) -> (L L^T)^-1 b for its factors (`_LSQ.solve`,
+        whose blocked solves hold for `_LSQ.factor`'s factors only: pass the two together;
         None: `_cho_solve`). Returns dx (n,); zeros when the matrix is not positive definite.
 
         start: None, or (M,) bool, a guess of the minimiser's active set (the set where the
@@ -767,7 +768,7 @@ class _LSQ:
         L, info = factor(JtJ, damp)
         if info != 0:
             return torch.zeros_like(g)
-        y0 = cho(g[:, None], L)[:, 0]                # A0^-1 g
+        y0 = cho(g[:, None], L)[:, 0]                       # A0^-1 g
         step = -y0
         if max_sweeps <= 1:
             if sets is not None:
