@@ -548,6 +548,58 @@ def test_transfer_keeps_the_motion_and_rescales_the_variables():
             {**TINY, "discretization": {"segments_per_stage": 3}}))).select([0]), x[:1], tall)
 
 
+def test_a_correction_start_is_the_targets_guess_plus_the_sources_change():
+    """correction_x: the target's guess plus (x - the source's guess) per control point, the
+    durations scaled by the guesses' ratio. From the source's own guess it is the target's
+    guess; onto the source itself it is x; the feet of a shorter body's solution land where
+    the target's guess puts them, unlike transfer_x's."""
+    from torchgait.api import correction_x, transfer_x
+
+    variants = expand_variants(config_from_dict(TINY))      # statures 1.6 and 1.9 m
+    P = build_problem(variants)
+    short, tall = P.select([0]), P.select([1])
+    g_short, g_tall = initial_guess(short), initial_guess(tall)
+    assert torch.allclose(correction_x(short, g_short, tall), g_tall, rtol=1e-12, atol=1e-12)
+    x = g_short.clone()
+    x[:, :-(P.G + 4)] += 1e-3 * torch.randn_like(x[:, :-(P.G + 4)],
+                                                generator=torch.Generator().manual_seed(0))
+    x[:, -(P.G + 4):] += 0.05
+    assert torch.allclose(correction_x(short, x, short), x, rtol=1e-12, atol=1e-12)
+    y = correction_x(short, x, tall)
+    change = short.control_points(x) - short.control_points(g_short)
+    assert torch.allclose(tall.control_points(y) - tall.control_points(g_tall), change,
+                          rtol=1e-10, atol=1e-12)
+    for d_y, d_x, g_t, g_s in zip(tall.unpack(y)[1:], short.unpack(x)[1:],
+                                  tall.unpack(g_tall)[1:], short.unpack(g_short)[1:],
+                                  strict=True):
+        assert torch.allclose(d_y, d_x * g_t / g_s, rtol=1e-12)
+    # where the guess puts the feet: the toe targets of a correction start are the guess's
+    ev_c, ev_s, ev_g = (tall.evaluate(z) for z in (y, transfer_x(short, x, tall), g_tall))
+    gap_c = (ev_c.residuals["toe_target"] - ev_g.residuals["toe_target"]).abs().max()
+    gap_s = (ev_s.residuals["toe_target"] - ev_g.residuals["toe_target"]).abs().max()
+    assert gap_c < 0.2 * gap_s, (gap_c, gap_s)
+    with pytest.raises(ValueError, match=r"correction_x: source's \(D, n_ctrl, G\)"):
+        correction_x(build_problem(expand_variants(config_from_dict(
+            {**TINY, "discretization": {"segments_per_stage": 3}}))).select([0]), x, tall)
+
+
+def test_transfer_mode_corrects_where_the_bodies_differ():
+    from torchgait.api import transfer_mode
+    from torchgait.config import ConfigError
+
+    v = expand_variants(config_from_dict(CHAINED))  # (0, 1.6), (0, 1.9), (0.2, 1.6), (0.2, 1.9)
+    assert transfer_mode(v[0], v[2]) == "solution"          # the slope only
+    assert transfer_mode(v[0], v[1]) == "correction"        # the stature
+    assert transfer_mode(v[0], v[2], "correction") == "correction"
+    assert transfer_mode(v[0], v[1], "solution") == "solution"
+    with pytest.raises(ValueError, match="continuation_transfer = 'guess': must be one of"):
+        transfer_mode(v[0], v[1], "guess")
+    with pytest.raises(ConfigError, match="solver.continuation_transfer"):
+        config_from_dict({**CHAINED, "solver": {"continuation_transfer": "guess"}})
+    cfg = config_from_dict({**CHAINED, "solver": {"continuation_transfer": "solution"}})
+    assert cfg.solver.continuation_transfer == "solution"
+
+
 def test_a_chain_starts_each_variant_from_its_predecessors_solution():
     """solve_chains, in this process and on two workers: each chain's first variant from
     the guess, the next from its predecessor's solution; each variant ends as it does when
@@ -694,8 +746,12 @@ def test_chains_heads_start_from_each_other_in_generations(monkeypatch):
     assert started == {0: "initial guess", 8: "initial guess", 2: n[0],
                        6: "initial guess", 4: n[6]}
     P, x = sol.problem, sol.result.x
-    assert torch.equal(sol.x0[2], api.transfer_x(P.select([0]), x[:1], P.select([2]))[0])
-    assert torch.equal(sol.x0[4], api.transfer_x(P.select([6]), x[6:7], P.select([4]))[0])
+    # the heads differ in stature: "auto" starts them from corrections of their guesses
+    assert torch.equal(sol.x0[2], api.correction_x(P.select([0]), x[:1], P.select([2]))[0])
+    assert torch.equal(sol.x0[4], api.correction_x(P.select([6]), x[6:7], P.select([4]))[0])
+    assert {b: e.get("start_transfer") for b, e in sol.extra.items() if b % 2 == 0} == \
+        {0: None, 8: None, 2: "correction", 6: None, 4: "correction"}
+    assert all(sol.extra[b]["start_transfer"] == "solution" for b in (1, 3, 5, 7))  # 9: 8 failed
     # a head with a start of its own keeps it, and its child still starts from it
     batches.clear()
     own = api.solve_chains(variants, chains, workers=1, heads=heads,

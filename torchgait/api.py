@@ -268,11 +268,72 @@ def _starts(P: GaitProblem, base: RunConfig) -> torch.Tensor:
     return initial_guess(P)
 
 
-def _neighbour_start(P: GaitProblem, variants, a: int, xa: torch.Tensor, b: int):
-    """Variant b's start from variant a's solution xa (1, n): (x0 (1, n) in P's dtype,
-    its `extra` entry naming a)."""
-    x = transfer_x(P.select([a]), xa.to(P.skel.device, P.skel.dtype), P.select([b]))
-    return x, {"started_from": variants[a].name}
+TRANSFERS = ("auto", "solution", "correction")
+
+
+def transfer_mode(va: Variant, vb: Variant, transfer: str = "auto") -> str:
+    """How variant vb starts from variant va's solution (solver.continuation_transfer):
+    "solution" or "correction" as given; "auto" is "correction" where the two bodies differ
+    (their model sections: stature, mass, segment factors), else "solution"."""
+    if transfer not in TRANSFERS:
+        raise ValueError(f"solver.continuation_transfer = {transfer!r}: must be one of "
+                         f"{', '.join(TRANSFERS)}")
+    if transfer == "auto":
+        return "correction" if va.config.model != vb.config.model else "solution"
+    return transfer
+
+
+def correction_x(source: GaitProblem, x: torch.Tensor, target: GaitProblem) -> torch.Tensor:
+    """Starts of target's variants (B, n) from source's solutions x (B, n) as corrections of
+    the guess: target's guess plus what the solve added to source's guess, per control
+    point [rad, m], and source's stage and outer durations [s] scaled by target's guessed
+    over source's (1 where both guessed the same).
+
+    The same joint angles on another body put its feet off their targets. From the
+    solution of the level walk at 1.55 m, the one at 1.593 m took 67 LM iterations from
+    that solution (`transfer_x`), 18 from this start and 48 from its own guess; the one at
+    1.65 m 153, 25 and 45. Along the slope (0 to 0.0214 at 1.55 m) both starts took 21
+    (docs/benchmark_notes.md, last section). The guess (`initial_guess`) places the feet,
+    pelvis and legs for each body; the solve's correction of it (the balance, the timing,
+    the arms) carries over. It costs two guesses, about 0.3 s each for the paper's walk."""
+    if (source.D, source.n_ctrl, source.G) != (target.D, target.n_ctrl, target.G):
+        raise ValueError(f"correction_x: source's (D, n_ctrl, G) = "
+                         f"{(source.D, source.n_ctrl, source.G)} differ from target's "
+                         f"{(target.D, target.n_ctrl, target.G)}")
+    dev, dt = target.skel.device, target.skel.dtype
+    ca, sa, oa = source.unpack(x)
+    ga_c, ga_s, ga_o = source.unpack(initial_guess(source))
+    gb_c, gb_s, gb_o = target.unpack(initial_guess(target))
+    ctrl = gb_c + (ca - ga_c).to(dev, dt)
+    stage = (sa * gb_s.to(sa) / ga_s).to(dev, dt)
+    outer = (oa * gb_o.to(oa) / ga_o).to(dev, dt)
+    return _pack_within_bounds(target, ctrl, stage, outer)
+
+
+def _neighbour_start(P: GaitProblem, variants, a: int, xa: torch.Tensor, b: int,
+                     transfer: str = "auto"):
+    """Variant b's start from variant a's solution xa (1, n), by `transfer_mode`: (x0 (1, n)
+    in P's dtype, its `extra` entry naming a and the transfer)."""
+    mode = transfer_mode(variants[a], variants[b], transfer)
+    how = transfer_x if mode == "solution" else correction_x
+    x = how(P.select([a]), xa.to(P.skel.device, P.skel.dtype), P.select([b]))
+    return x, {"started_from": variants[a].name, "start_transfer": mode}
+
+
+@dataclass(frozen=True)
+class _FromNeighbour:
+    """A worker's start from another variant's solution x (1, n), computed in the worker
+    (the correction's guesses on its own thread count, as in one process)."""
+
+    variant: Variant
+    x: torch.Tensor
+    transfer: str
+
+
+def _start_in_worker(variants, device, dtype, start: _FromNeighbour) -> torch.Tensor:
+    P = build_problem([start.variant, *variants], device=device, dtype=dtype)
+    x, _ = _neighbour_start(P, [start.variant, *variants], 0, start.x, 1, start.transfer)
+    return x
 
 
 def _head_depths(heads: dict, firsts: set) -> dict:
@@ -380,7 +441,8 @@ def solve_chains(variants: list[Variant], chains: list[list[int]], *, device=Non
             guess = dict(zip(cold, _starts(P.select(cold), base), strict=True)) if cold else {}
             for ci, b in zip(group, idx, strict=True):
                 if last[ci] is not None or b in src:
-                    x, extra[b] = _neighbour_start(P, variants, *(src.get(b) or last[ci]), b)
+                    x, extra[b] = _neighbour_start(P, variants, *(src.get(b) or last[ci]), b,
+                                                   base.solver.continuation_transfer)
                     rows.append(x)
                 elif b in starts:
                     rows.append(starts[b][0].to(P.skel.device, P.skel.dtype)[None])
@@ -411,7 +473,10 @@ def _worker_init(threads: int) -> None:
 
 
 def _solve_chunk(variants, device, dtype, x0, settings) -> tuple:
-    """In a worker process: (x0, SolveResult, wall s) of `variants`, on the CPU."""
+    """In a worker process: (x0, SolveResult, wall s) of `variants`, on the CPU; x0 None
+    (the guess), (B, n), or a `_FromNeighbour` (one variant)."""
+    if isinstance(x0, _FromNeighbour):
+        x0 = _start_in_worker(variants, device, dtype, x0)
     # a chunk is solved as given: the chains, if any, are the caller's (solve_in_processes)
     sol = solve_variants(variants, device=device, dtype=dtype, x0=x0, settings=settings,
                          workers=1, continuation=False)
@@ -542,6 +607,12 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
             pending[pool.submit(_solve_chunk, [variants[b] for b in idx], str(device),
                                 P.skel.dtype, start, settings)] = idx
 
+        def from_neighbour(a, xa, b):
+            """b's start from a's solution xa (1, n), made in the worker (`_start_in_worker`)."""
+            mode = transfer_mode(variants[a], variants[b], base.solver.continuation_transfer)
+            extra[b] = {"started_from": variants[a].name, "start_transfer": mode}
+            return _FromNeighbour(variants[a], xa.cpu(), mode)
+
         pending = {}
         for idx in chunks:
             if chains is not None:
@@ -573,8 +644,7 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
                 a = idx[0]
                 for h in children.get(a, []):      # first variants that start from this one
                     if r.status[0] == "converged":
-                        x, extra[h] = _neighbour_start(P, variants, a, r.x[:1], h)
-                        submit([h], x.cpu())
+                        submit([h], from_neighbour(a, r.x[:1], h))
                     else:
                         extra[h] = {"started_from": _origin(base)}
                         submit([h], None)
@@ -586,8 +656,7 @@ def solve_in_processes(variants: list[Variant], workers: int, *, device=None, dt
                     submit([b], None)
                 else:
                     last[b] = good
-                    x, extra[b] = _neighbour_start(P, variants, *good, b)
-                    submit([b], x.cpu())
+                    submit([b], from_neighbour(*good, b))
         finished = True
     finally:
         # an error or an interrupt stops the workers at once; their chunks are lost, the

@@ -242,11 +242,17 @@ class SolverSection:
     continuation_heads: another sweep axis, or None (the default): with continuation set,
         the chains' first variants also start from each other along this axis, from two
         roots at its first and last values (`api.continuation_heads`), instead of each from
-        the guess. On the benchmark's 8 x 8 grid along the slope, heads along the stature
-        start 6 of the 8 first variants warm: 0.87 to 0.89 of the time, costs 0.70 in
-        geometric mean; on its 4 x 4 grid (statures 0.1 m apart) one first variant took 297
-        iterations from its neighbour, 1.9 times the batch's time (docs/benchmark_notes.md):
-        it pays where the axis is finely sampled.
+        the guess. Along the stature, with continuation_transfer "auto", the benchmark's
+        8 x 8 grid along the slope took 0.85 of the variant-iterations in 0.89 and 0.95 of
+        the time, and four fresh 4 x 4 grids 0.84 of them in 0.72 to 0.90 of the time
+        (docs/benchmark_notes.md, last section). Before the correction starts, a first
+        variant 0.1 m from its head took 297 iterations, and the 4 x 4 grid 1.9 times as
+        long.
+    continuation_transfer: how a variant starts from its neighbour's solution
+        (`api.transfer_mode`): "solution" (its control points and durations as they are),
+        "correction" (its own guess plus what the solve changed in the neighbour's guess,
+        `api.correction_x`), or "auto" (the default): "correction" where the two bodies
+        differ, "solution" where only the surface, plan or gait does.
     """
 
     method: str = "al"
@@ -291,6 +297,7 @@ class SolverSection:
     warm_start: Path | None = None
     continuation: str | None = None
     continuation_heads: str | None = None
+    continuation_transfer: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -657,6 +664,7 @@ _SCHEMA: dict[str, Any] = {
         "warm_start": _warm_start,
         "continuation": _opt_str,
         "continuation_heads": _opt_str,
+        "continuation_transfer": _choice("auto", "solution", "correction"),
     },
     "output": {
         "rate_hz": _num(gt=0, unit="Hz"),
