@@ -69,6 +69,16 @@ def test_envelope_plan_follows_each_rows_first_nonzero():
     assert plan.flops() < 10 ** 3 / 6 + 4 ** 3    # at most about the dense factorisation's
 
 
+def test_an_empty_pattern_has_an_empty_plan_factor_and_solve():
+    """No variables: no rows, no blocks, a 0 x 0 factor and (0, k) solutions."""
+    plan = ev.EnvelopePlan(torch.zeros(0, 0, dtype=torch.bool))
+    assert plan.n == 0 and plan.first.shape == (0,) and plan.blocks == [] and plan.flops() == 0
+    A = torch.zeros(0, 0, dtype=torch.float64)
+    L, info = ev.envelope_cholesky(A, torch.zeros(0, dtype=torch.float64), plan)
+    assert L.shape == (0, 0) and info == 0
+    assert ev.envelope_solve(torch.zeros(0, 3, dtype=torch.float64), L, plan).shape == (0, 3)
+
+
 @pytest.mark.parametrize("block", [1, 3, 8, 32, 200])
 def test_envelope_cholesky_is_the_cholesky_factor(block):
     """The blocked factor within the envelope is the Cholesky factor of A + diag(damp) to

@@ -143,7 +143,8 @@ class EnvelopePlan:
         idx = torch.arange(n)
         low = torch.tril(P, -1)
         has = low.any(1)
-        self.first = torch.where(has, low.to(torch.uint8).argmax(1), idx)
+        # argmax has no empty reduction: a 0 x 0 pattern (no variables) has no rows
+        self.first = torch.where(has, low.to(torch.uint8).argmax(1), idx) if n else idx
         self.n, self.block = n, block
         self.blocks = [(i0, min(n, i0 + block), int(self.first[i0:i0 + block].min()))
                        for i0 in range(0, n, block)]
