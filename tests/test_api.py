@@ -607,7 +607,9 @@ def test_a_chain_starts_each_variant_from_its_predecessors_solution():
     each variant started."""
     from torchgait.api import solve_variants, transfer_x
 
-    variants = expand_variants(config_from_dict(CHAINED))
+    # slopes 0 and 0.1 (CHAINED's 0.2 takes the link at 1.9 m 147 iterations, 10 s)
+    variants = expand_variants(config_from_dict(
+        {**CHAINED, "sweep": {"slope": [0.0, 0.1], "stature": [1.6, 1.9]}}))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -839,7 +841,7 @@ def test_chains_heads_on_two_workers_are_the_same_as_in_this_process():
     gets in this process (roots first, each head from its head)."""
     from torchgait.api import solve_variants
 
-    cfg = {**CHAINED, "sweep": {"slope": [0.0, 0.2], "stature": [1.6, 1.75, 1.9]},
+    cfg = {**CHAINED, "sweep": {"slope": [0.0, 0.1], "stature": [1.6, 1.75, 1.9]},
            "solver": {**CHAINED["solver"], "continuation_heads": "stature"}}
     variants = expand_variants(config_from_dict(cfg))
     threads = torch.get_num_threads()

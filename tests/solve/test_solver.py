@@ -583,7 +583,9 @@ def test_feasibility_solve_stops_at_its_first_feasible_iterate(skel, inner):
     # without a cost a variant is done once it meets every tolerance: one iteration fewer
     # leaves it infeasible (a solver that went on to the end of its inner solve would have
     # been feasible for a while before it stopped)
-    Pk = small_problem(skel, settings=replace(KIN, cost_weights={}))
+    # L-BFGS on 4 segments per stage: 154 iterations there against 205 on 6 (8.6 s a solve)
+    seg = KIN.segments_per_stage if inner == "lm" else 4
+    Pk = small_problem(skel, settings=replace(KIN, cost_weights={}, segments_per_stage=seg))
     x0 = initial_guess(Pk)
     run, kw = (solve_batch_lm, dict(max_evals=120, max_inner=15)) if inner == "lm" \
         else (solve_batch, dict(max_evals=600, max_inner=60))
@@ -738,8 +740,14 @@ def test_line_min_finds_the_minimum_along_the_line():
 
         t = _line_min(r, Jp, dx, p, damp, always)
         assert 0.0 <= t <= 1.0
+        # phi on the whole grid at once, as _model forms it per point
         grid = torch.linspace(0, 1, 4001, dtype=torch.float64)
-        best = min(float(phi(float(u))) for u in grid)
+        X = dx + grid[:, None] * p                                   # (4001, n)
+        R = F + X @ J.T
+        R = torch.where(always | (R > 0), R, torch.zeros_like(R))
+        values = 0.5 * (R * R).sum(1) + 0.5 * ((damp * X) * X).sum(1)
+        assert abs(float(values[-1]) - float(phi(1.0))) <= 1e-12 * max(1.0, float(phi(1.0)))
+        best = float(values.min())
         assert float(phi(t)) <= best + 1e-12 * max(1.0, abs(best)), seed
         # first-order condition: phi'(t) = 0 inside, <= 0 at t = 1, >= 0 at t = 0
         d = float(_model(J, F, always, damp, dx + t * p)[1] @ p)
