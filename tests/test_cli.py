@@ -249,3 +249,40 @@ def test_a_rerun_starts_a_chain_from_the_converged_variant_on_disk(tmp_path):
     want = warm_start_x(build_problem([variants[2]]),
                         tmp_path / "out" / done.name / "results.npz")[0]
     assert torch.equal(x, want)
+    # along the stature the start from disk is a correction of the guess, as in memory
+    from torchgait.api import correction_x
+
+    cfg = load_config(_tiny_config(tmp_path, "{gif: false}", "{stature: [1.6, 1.75, 1.9]}",
+                                   "{continuation: stature}"))
+    variants = expand_variants(cfg)
+    done = variants[1]
+    P = build_problem([done])
+    (tmp_path / "out" / done.name).mkdir(parents=True)
+    write_results_npz(tmp_path / "out" / done.name / "results.npz",
+                      dense_arrays(P, initial_guess(P) * 1.001, 0))
+    (tmp_path / "out" / done.name / "summary.json").write_text(
+        _json.dumps({"status": "converged"}))
+    chains, starts = _chains_to_solve(cfg, variants, [variants[0], variants[2]],
+                                      tmp_path / "out")
+    Q = build_problem([done, variants[2]])
+    path = tmp_path / "out" / done.name / "results.npz"
+    want = correction_x(Q.select([0]), warm_start_x(Q.select([0]), path), Q.select([1]))[0]
+    assert chains == [[0], [1]] and torch.equal(starts[1][0], want)
+    assert not torch.equal(want, warm_start_x(Q.select([1]), path)[0])
+
+
+def test_summary_csv_names_how_each_variant_started(tmp_path):
+    """summary.csv gets started_from and start_transfer columns where the rows have them."""
+    from torchgait.cli import _write_csv
+
+    base = {"max_violation": {"zmp": 0.001}, "tolerance": {"zmp": 0.002}, "params": {}}
+    rows = [{**base, "name": "a", "started_from": "initial guess"},
+            {**base, "name": "b", "started_from": "a", "start_transfer": "correction"}]
+    _write_csv(tmp_path / "s.csv", rows)
+    head, first, second = (tmp_path / "s.csv").read_text().splitlines()
+    cols = head.split(",")
+    assert cols[-2:] == ["started_from", "start_transfer"]
+    assert first.split(",")[-2:] == ["initial guess", ""]
+    assert second.split(",")[-2:] == ["a", "correction"]
+    _write_csv(tmp_path / "t.csv", [{**base, "name": "c"}])
+    assert "start_transfer" not in (tmp_path / "t.csv").read_text()

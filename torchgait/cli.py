@@ -109,6 +109,8 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
     keys = list(SUMMARY_COLUMNS)
     if any("started_from" in r for r in rows):      # solver.continuation: where each began
         keys.append("started_from")
+    if any("start_transfer" in r for r in rows):    # and how (api.transfer_mode)
+        keys.append("start_transfer")
     extra = sorted({k for r in rows for k in r.get("params", {})})
     w = csv.writer(buf)
     w.writerow(keys + extra)
@@ -165,8 +167,9 @@ def _chains_to_solve(cfg, variants, todo, out_dir):
     """solver.continuation for a run that skips the variants already converged in out_dir:
     the chains over todo (indices into it) and, for a chain that follows a converged
     variant on disk, its start from that variant's results.npz. A converged variant splits
-    its chain: the ones after it start from it, as in a run that solved it just now."""
-    from .api import build_problem, continuation_chains, warm_start_x
+    its chain: the ones after it start from it, as in a run that solved it just now (as
+    a correction of the guess where solver.continuation_transfer says so, `api.transfer_mode`)."""
+    from .api import build_problem, continuation_chains, correction_x, transfer_mode, warm_start_x
 
     at = {v.name: i for i, v in enumerate(todo)}
     chains, starts = [], {}
@@ -176,13 +179,19 @@ def _chains_to_solve(cfg, variants, todo, out_dir):
             v = variants[b]
             if v.name in at:
                 if not seg and before is not None:
-                    x = warm_start_x(build_problem([v]), out_dir / before / "results.npz")
-                    starts[at[v.name]] = (x[0], before)
+                    path = out_dir / before.name / "results.npz"
+                    if transfer_mode(before, v, cfg.solver.continuation_transfer) == "correction":
+                        P = build_problem([before, v])
+                        x = correction_x(P.select([0]), warm_start_x(P.select([0]), path),
+                                         P.select([1]))
+                    else:
+                        x = warm_start_x(build_problem([v]), path)
+                    starts[at[v.name]] = (x[0], before.name)
                 seg.append(at[v.name])
             else:
                 if seg:
                     chains.append(seg)
-                seg, before = [], v.name
+                seg, before = [], v
         if seg:
             chains.append(seg)
     return chains, starts

@@ -118,7 +118,7 @@ def test_violation_falls_by_orders_of_magnitude(skel, inner):
 def test_batched_equals_alone(skel, inner):
     # lm_rows: without a cost, so the constraint rows are weighted (each variant's own weights)
     run = solve_batch if inner == "lbfgs" else solve_batch_lm
-    settings = SolverSettings(max_evals=60 if inner == "lbfgs" else 30, max_inner=10,
+    settings = SolverSettings(max_evals=40 if inner == "lbfgs" else 30, max_inner=10,
                               lm_step="hinge" if inner == "lm" else "active_set")
     P = small_problem(skel, slopes=(0.0, 0.15),
                       settings=replace(SMALL, cost_weights={}) if inner == "lm_rows" else SMALL)

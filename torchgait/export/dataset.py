@@ -266,6 +266,8 @@ def index_row(summary: dict, metrics: dict, shard: int) -> dict:
                shard=shard, error="")
     if "started_from" in summary:       # solver.continuation
         row["started_from"] = summary["started_from"]
+    if "start_transfer" in summary:     # from a neighbour: "solution" or "correction"
+        row["start_transfer"] = summary["start_transfer"]
     return row
 
 
@@ -629,6 +631,12 @@ def column_doc(col: str, params=()) -> tuple[str, str]:
         return INDEX_DOCS[col]
     if col in METRIC_DOCS:
         return METRIC_DOCS[col]
+    if col == "started_from":           # solver.continuation
+        return ("", "what the solve started from: another variant's name, the initial guess "
+                    "or solver.warm_start")
+    if col == "start_transfer":
+        return ("", "from another variant: its solution as it is (solution) or as a "
+                    "correction of this variant's guess (correction)")
     if m := re.fullmatch(r"stage(\d+)_(\w+)_s", col):
         return ("s", f"duration of stage {m.group(1)} ({m.group(2)})")
     if col.startswith("max_violation_"):
