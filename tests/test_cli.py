@@ -187,6 +187,16 @@ def test_solve_hands_the_chains_heads_to_solve_chains(tmp_path, capsys, monkeypa
     assert code != 0 and "stopped here" in err
     # chains [0, 3], [1, 4], [2, 5] (stature fastest); 1.7 m from 1.8 m
     assert given["chains"] == [[0, 3], [1, 4], [2, 5]] and given["heads"] == {1: 2}
+    # the same from the command line, over a config without them
+    bare = _tiny_config(tmp_path, "{gif: false, plots: false, usd: none}",
+                        "{slope: [0.0, 0.1], stature: [1.6, 1.7, 1.8]}")
+    given.clear()
+    code, _, err = run(capsys, "solve", str(bare), "--out", str(tmp_path / "h2"),
+                       "--continuation", "slope", "--continuation-heads", "stature")
+    assert code != 0 and "stopped here" in err and given["heads"] == {1: 2}
+    code, _, err = run(capsys, "solve", str(bare), "--out", str(tmp_path / "h3"),
+                       "--continuation-heads", "stature")
+    assert code != 0 and "solver.continuation_heads" in err and "needs solver.continuation" in err
 
 
 def test_progress_shows_a_feasible_violation_below_one():

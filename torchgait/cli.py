@@ -258,7 +258,8 @@ def cmd_solve(args) -> int:
     try:
         cfg = load_config(args.config)
         cfg = with_overrides(cfg, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
-                             workers=args.workers, continuation=args.continuation)
+                             workers=args.workers, continuation=args.continuation,
+                             continuation_heads=args.continuation_heads)
         variants = expand_variants(cfg)
     except ConfigError as e:
         return _err(str(e))
@@ -511,6 +512,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="solve the sweep along chains of AXIS (a sweep axis as written, "
                    "e.g. slope), each variant from its solved neighbour; none: every variant "
                    "from the guess (solver.continuation)")
+    s.add_argument("--continuation-heads", metavar="AXIS",
+                   help="with --continuation, start the chains' first variants from each other "
+                   "along this other sweep axis, e.g. stature, from two roots at its ends; none: "
+                   "each from the guess (solver.continuation_heads)")
     s.add_argument("--audit", action="store_true",
                    help="also integrate every constraint's violation over continuous time "
                    "(torchdiffeq) into summary.json (slow: ~10 s per variant)")

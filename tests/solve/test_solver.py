@@ -93,8 +93,10 @@ KIN = ProblemSettings(segments_per_stage=6, samples_per_segment=1,
 @pytest.mark.parametrize("inner", ["lm", "lm_marquardt", "lm_geodesic", "lm_fixed", "lm_warm_set",
                                    "lbfgs"])
 def test_violation_falls_by_orders_of_magnitude(skel, inner):
-    # the kinematic families of a one-step walk (the solver's first phase)
-    P = small_problem(skel, settings=KIN)
+    # the kinematic families of a one-step walk (the solver's first phase); L-BFGS on 4
+    # segments per stage, where it takes about 0.7 of its time on 6
+    seg = 4 if inner == "lbfgs" else KIN.segments_per_stage
+    P = small_problem(skel, settings=replace(KIN, segments_per_stage=seg))
     x0 = initial_guess(P)
     m = _Merit(P, SolverSettings())
     v0, _, _ = m.violation_at(x0, torch.ones(1, dtype=torch.bool))
