@@ -549,10 +549,10 @@ def test_transfer_keeps_the_motion_and_rescales_the_variables():
 
 
 def test_a_correction_start_is_the_targets_guess_plus_the_sources_change():
-    """correction_x: the target's guess plus (x - the source's guess) per control point, the
-    durations scaled by the guesses' ratio. From the source's own guess it is the target's
-    guess; onto the source itself it is x; the feet of a shorter body's solution land where
-    the target's guess puts them, unlike transfer_x's."""
+    """correction_x: the target's guess plus (x - the source's guess) per control point, on
+    the target's guessed durations. From the source's own guess it is the target's guess;
+    onto the source itself it is x's control points on the guess's durations; the feet of a
+    shorter body's solution land where the target's guess puts them, unlike transfer_x's."""
     from torchgait.api import correction_x, transfer_x
 
     variants = expand_variants(config_from_dict(TINY))      # statures 1.6 and 1.9 m
@@ -564,15 +564,16 @@ def test_a_correction_start_is_the_targets_guess_plus_the_sources_change():
     x[:, :-(P.G + 4)] += 1e-3 * torch.randn_like(x[:, :-(P.G + 4)],
                                                 generator=torch.Generator().manual_seed(0))
     x[:, -(P.G + 4):] += 0.05
-    assert torch.allclose(correction_x(short, x, short), x, rtol=1e-12, atol=1e-12)
+    own = correction_x(short, x, short)
+    assert torch.allclose(short.unpack(own)[0], short.unpack(x)[0], rtol=1e-12, atol=1e-12)
     y = correction_x(short, x, tall)
     change = short.control_points(x) - short.control_points(g_short)
     assert torch.allclose(tall.control_points(y) - tall.control_points(g_tall), change,
                           rtol=1e-10, atol=1e-12)
-    for d_y, d_x, g_t, g_s in zip(tall.unpack(y)[1:], short.unpack(x)[1:],
-                                  tall.unpack(g_tall)[1:], short.unpack(g_short)[1:],
-                                  strict=True):
-        assert torch.allclose(d_y, d_x * g_t / g_s, rtol=1e-12)
+    for d_y, d_g, d_x in zip(tall.unpack(y)[1:], tall.unpack(g_tall)[1:],
+                             short.unpack(x)[1:], strict=True):
+        assert torch.allclose(d_y, d_g, rtol=1e-12)           # the guess's durations
+        assert not torch.allclose(d_y, d_x, rtol=1e-3)        # not the source's
     # where the guess puts the feet: the toe targets of a correction start are the guess's
     ev_c, ev_s, ev_g = (tall.evaluate(z) for z in (y, transfer_x(short, x, tall), g_tall))
     gap_c = (ev_c.residuals["toe_target"] - ev_g.residuals["toe_target"]).abs().max()

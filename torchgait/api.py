@@ -285,29 +285,33 @@ def transfer_mode(va: Variant, vb: Variant, transfer: str = "auto") -> str:
 
 def correction_x(source: GaitProblem, x: torch.Tensor, target: GaitProblem) -> torch.Tensor:
     """Starts of target's variants (B, n) from source's solutions x (B, n) as corrections of
-    the guess: target's guess plus what the solve added to source's guess, per control
-    point [rad, m], and source's stage and outer durations [s] scaled by target's guessed
-    over source's (1 where both guessed the same).
+    the guess: target's guess plus what the solve changed in source's guess, per control
+    point [rad, m], on target's guessed stage and outer durations [s].
 
     The same joint angles on another body put its feet off their targets. From the
     solution of the level walk at 1.55 m, the one at 1.593 m took 67 LM iterations from
-    that solution (`transfer_x`), 18 from this start and 48 from its own guess; the one at
-    1.65 m 153, 25 and 45. Along the slope (0 to 0.0214 at 1.55 m) both starts took 21
-    (docs/benchmark_notes.md, last section). The guess (`initial_guess`) places the feet,
-    pelvis and legs for each body; the solve's correction of it (the balance, the timing,
-    the arms) carries over. It costs two guesses, about 0.3 s each for the paper's walk."""
+    that solution (`transfer_x`), 29 from this start and 48 from its own guess; the one at
+    1.65 m 153, 28 and 45 (docs/benchmark_notes.md, last section). The guess
+    (`initial_guess`) places the feet, pelvis and legs for each body; the solve's
+    correction of it (the balance, the posture, the arms) carries over.
+
+    The durations are the guess's, not the source's: a solve may end in a slower walk than
+    its guess (the config's walk at 1.85 m took 8.7 s against its guess's 5.4 s), and a
+    start on those durations keeps that family along the stature. From there the walk at
+    1.70 m ended at 11.9 s and a cost of 1.2e-5 on the source's durations (29 iterations),
+    at 5.6 s and 9.1e-9 on its guess's (35), at 5.4 s and 2.8e-7 from its guess alone (58).
+    It costs two guesses, about 0.3 s each for the paper's walk."""
     if (source.D, source.n_ctrl, source.G) != (target.D, target.n_ctrl, target.G):
         raise ValueError(f"correction_x: source's (D, n_ctrl, G) = "
                          f"{(source.D, source.n_ctrl, source.G)} differ from target's "
                          f"{(target.D, target.n_ctrl, target.G)}")
     dev, dt = target.skel.device, target.skel.dtype
-    ca, sa, oa = source.unpack(x)
-    ga_c, ga_s, ga_o = source.unpack(initial_guess(source))
+    ca = source.unpack(x)[0]
+    ga_c = source.unpack(initial_guess(source))[0]
     gb_c, gb_s, gb_o = target.unpack(initial_guess(target))
     ctrl = gb_c + (ca - ga_c).to(dev, dt)
-    stage = (sa * gb_s.to(sa) / ga_s).to(dev, dt)
-    outer = (oa * gb_o.to(oa) / ga_o).to(dev, dt)
-    return _pack_within_bounds(target, ctrl, stage, outer)
+    return _pack_within_bounds(target, ctrl, gb_s.expand(ctrl.shape[0], -1),
+                               gb_o.expand(ctrl.shape[0], -1))
 
 
 def _neighbour_start(P: GaitProblem, variants, a: int, xa: torch.Tensor, b: int,
