@@ -243,8 +243,9 @@ class SolverSection:
         the chains' first variants also start from each other along this axis, from two
         roots at its first and last values (`api.continuation_heads`), instead of each from
         the guess. Along the stature, with continuation_transfer "auto", the benchmark's
-        8 x 8 grid along the slope took 0.85 of the variant-iterations in 0.89 and 0.95 of
-        the time, and four fresh 4 x 4 grids 0.84 of them in 0.72 to 0.90 of the time
+        8 x 8 grid along the slope took 0.88 of the variant-iterations (0.89 and 0.95 of the
+        time side by side, in the correction's first form) at costs 0.41 times as high in
+        geometric mean, and four fresh 4 x 4 grids 0.88 of them at costs 0.60 times as high
         (docs/benchmark_notes.md, last section). Before the correction starts, a first
         variant 0.1 m from its head took 297 iterations, and the 4 x 4 grid 1.9 times as
         long.
