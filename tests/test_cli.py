@@ -228,54 +228,53 @@ def test_cache_command_lists_and_clears_only_its_entries(tmp_path, capsys, monke
     assert code == 0 and "off" in out
 
 
-def test_a_rerun_starts_a_chain_from_the_converged_variant_on_disk(tmp_path):
-    """_chains_to_solve: a converged variant already in --out splits its chain, and the
-    variant after it starts from its results.npz (warm_start_x), named in started_from."""
+def _converged_on_disk(out, variant, scale: float = 1.0):
+    """variant's guess (times scale) written to out/NAME as a converged result: its
+    results.npz's path."""
     import json as _json
 
-    import torch
-
-    from torchgait.api import build_problem, warm_start_x
-    from torchgait.cli import _chains_to_solve
-    from torchgait.config import expand_variants, load_config
+    from torchgait.api import build_problem
     from torchgait.export.results import dense_arrays, write_results_npz
     from torchgait.gait.guess import initial_guess
+
+    P = build_problem([variant])
+    (out / variant.name).mkdir(parents=True)
+    write_results_npz(out / variant.name / "results.npz",
+                      dense_arrays(P, initial_guess(P) * scale, 0))
+    (out / variant.name / "summary.json").write_text(_json.dumps({"status": "converged"}))
+    return out / variant.name / "results.npz"
+
+
+def test_a_rerun_starts_a_chain_from_the_converged_variant_on_disk(tmp_path):
+    """_chains_to_solve: a converged variant already in --out splits its chain, and the
+    variant after it starts from its results.npz (warm_start_x), named in started_from;
+    along a body axis as a correction of the guess (correction_x), as in memory."""
+    import torch
+
+    from torchgait.api import build_problem, correction_x, warm_start_x
+    from torchgait.cli import _chains_to_solve
+    from torchgait.config import expand_variants, load_config
 
     cfg = load_config(_tiny_config(tmp_path, "{gif: false}", "{slope: [0.0, 0.1, 0.2]}",
                                    "{continuation: slope}"))
     variants = expand_variants(cfg)
     done = variants[1]
-    P = build_problem([done])
-    (tmp_path / "out" / done.name).mkdir(parents=True)
-    write_results_npz(tmp_path / "out" / done.name / "results.npz",
-                      dense_arrays(P, initial_guess(P), 0))
-    (tmp_path / "out" / done.name / "summary.json").write_text(
-        _json.dumps({"status": "converged"}))
+    path = _converged_on_disk(tmp_path / "out", done)
     todo = [variants[0], variants[2]]
     chains, starts = _chains_to_solve(cfg, variants, todo, tmp_path / "out")
     assert chains == [[0], [1]] and set(starts) == {1}
     x, origin = starts[1]
     assert origin == done.name
-    want = warm_start_x(build_problem([variants[2]]),
-                        tmp_path / "out" / done.name / "results.npz")[0]
-    assert torch.equal(x, want)
-    # along the stature the start from disk is a correction of the guess, as in memory
-    from torchgait.api import correction_x
-
+    assert torch.equal(x, warm_start_x(build_problem([variants[2]]), path)[0])
+    # along the stature the start from disk is a correction of the guess
     cfg = load_config(_tiny_config(tmp_path, "{gif: false}", "{stature: [1.6, 1.75, 1.9]}",
                                    "{continuation: stature}"))
     variants = expand_variants(cfg)
     done = variants[1]
-    P = build_problem([done])
-    (tmp_path / "out" / done.name).mkdir(parents=True)
-    write_results_npz(tmp_path / "out" / done.name / "results.npz",
-                      dense_arrays(P, initial_guess(P) * 1.001, 0))
-    (tmp_path / "out" / done.name / "summary.json").write_text(
-        _json.dumps({"status": "converged"}))
+    path = _converged_on_disk(tmp_path / "out", done, scale=1.001)
     chains, starts = _chains_to_solve(cfg, variants, [variants[0], variants[2]],
                                       tmp_path / "out")
     Q = build_problem([done, variants[2]])
-    path = tmp_path / "out" / done.name / "results.npz"
     want = correction_x(Q.select([0]), warm_start_x(Q.select([0]), path), Q.select([1]))[0]
     assert chains == [[0], [1]] and torch.equal(starts[1][0], want)
     assert not torch.equal(want, warm_start_x(Q.select([1]), path)[0])
