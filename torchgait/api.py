@@ -335,6 +335,7 @@ class _FromNeighbour:
 
 
 def _start_in_worker(variants, device, dtype, start: _FromNeighbour) -> torch.Tensor:
+    """The start (1, n) of the one variant in `variants` from `start`, in device / dtype."""
     P = build_problem([start.variant, *variants], device=device, dtype=dtype)
     x, _ = _neighbour_start(P, [start.variant, *variants], 0, start.x, 1, start.transfer)
     return x
