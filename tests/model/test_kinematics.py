@@ -275,6 +275,41 @@ def test_prismatic_dof_on_a_moving_parent(kim_dict):
                                    rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("sliding", [False, True])
+def test_level_branches_equal_the_mixed_formulas(kim_dict, monkeypatch, sliding):
+    """The revolute-only and prismatic-only levels drop the general formulas' terms times
+    0 and 1; the result is the same to the bit as every level taken as "mixed" (float64
+    and float32), on the paper's body and on one with a sliding knee and elbow (whose
+    levels of those DOFs are mixed)."""
+    import torchgait.model.kinematics as km
+    from torchgait.model.skeleton import skeleton_from_dict
+
+    if sliding:
+        for s in kim_dict["segments"]:
+            for spec in s["joint"]["dofs"]:
+                if spec["q"] in (14, 20):
+                    spec.update(type="prismatic", axis=[0.3, 0, 1], limits=[-0.3, 0.3])
+                    spec.pop("limits_deg", None)
+    body = skeleton_from_dict(kim_dict)
+    kinds = km._level_maps(body, "cpu")[3]
+    assert kinds[:3] == ("prismatic",) * 3 and "revolute" in kinds
+    assert ("mixed" in kinds) == sliding
+    real = km._level_maps
+
+    def all_mixed(skel, device):
+        levels, parent_slot, inv, kinds = real(skel, device)
+        return levels, parent_slot, inv, ("mixed",) * len(kinds)
+
+    for dtype in (torch.float64, torch.float32):
+        q, qd, qdd = (t.to(dtype) for t in Trajectory(B=2, seed=21)(T_SAMPLES))
+        fast = forward_kinematics(body.to(dtype=dtype), q, qd, qdd)
+        monkeypatch.setattr(km, "_level_maps", all_mixed)
+        general = forward_kinematics(body.to(dtype=dtype), q, qd, qdd)
+        monkeypatch.setattr(km, "_level_maps", real)
+        for f in FIELDS:
+            assert torch.equal(getattr(fast, f), getattr(general, f)), (dtype, f)
+
+
 def test_zero_rates_give_zero_derivatives(skel):
     q, _, _ = Trajectory(B=1, seed=5)(T_SAMPLES)
     kin = forward_kinematics(skel, q)

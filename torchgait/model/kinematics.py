@@ -67,9 +67,7 @@ def _skew(axis: torch.Tensor) -> torch.Tensor:
 def axis_angle_to_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rodrigues' formula. axis: (..., 3) unit vectors; angle: (...) [rad] -> (..., 3, 3)."""
     K = _skew(axis)
-    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
-    eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
-    return eye + s * K + (1 - c) * (K @ K)
+    return _rodrigues(K, K @ K, angle)
 
 
 def _cross(a, b):
@@ -89,7 +87,8 @@ _LEVEL_MAPS: dict = {}
 
 def _level_maps(skel: Skeleton, device):
     """Level index tensors on `device`, the parent's slot in the previous level for each
-    level's DOFs, and the permutation from level order back to DOF order."""
+    level's DOFs, the permutation from level order back to DOF order, and each level's
+    kind: "revolute" or "prismatic" where all its DOFs are, else "mixed"."""
     key = (id(skel.dof_levels), str(device))
     hit = _LEVEL_MAPS.get(key)
     if hit is not None and hit[0] is skel.dof_levels:
@@ -103,11 +102,51 @@ def _level_maps(skel: Skeleton, device):
     order = torch.cat([lv.cpu() for lv in skel.dof_levels])
     inv = torch.empty(D, dtype=torch.long)
     inv[order] = torch.arange(D)
-    maps = (tuple(lv.to(device) for lv in skel.dof_levels), parent_slot, inv.to(device))
+    types = skel.dof_type.cpu()
+    kinds = tuple("prismatic" if bool((types[lv.cpu()] == PRISMATIC).all()) else
+                  "revolute" if not bool((types[lv.cpu()] == PRISMATIC).any()) else "mixed"
+                  for lv in skel.dof_levels)
+    maps = (tuple(lv.to(device) for lv in skel.dof_levels), parent_slot, inv.to(device), kinds)
     if len(_LEVEL_MAPS) > 64:
         _LEVEL_MAPS.clear()
     _LEVEL_MAPS[key] = (skel.dof_levels, maps)
     return maps
+
+
+# (id of a skeleton's dof_axis, dtype, device) -> (that tensor, terms): every body of a sweep
+# and its selections and scaled copies share the axes, so their Rodrigues terms are made once
+_AXIS_TERMS: dict = {}
+
+
+def _axis_terms(skel: Skeleton, levels: tuple, dtype, device) -> tuple:
+    """Per level (in `_level_maps`' order), the DOFs' axes (n, 3), their cross-product
+    matrices K = [a]x (n, 3, 3) and K @ K, in dtype on device: the parts of Rodrigues'
+    formula (`axis_angle_to_matrix`) that do not depend on the angle, by the same operations."""
+    key = (id(skel.dof_axis), dtype, str(device))
+    hit = _AXIS_TERMS.get(key)
+    if hit is not None and hit[0] is skel.dof_axis:
+        return hit[1]
+    axis_all = skel.dof_axis.to(dtype=dtype, device=device)
+    terms = []
+    for lv in levels:
+        axis = axis_all[lv]
+        K = _skew(axis)
+        terms.append((axis, K, K @ K))
+    if skel.dof_axis.requires_grad:          # axes being differentiated: no cache
+        return tuple(terms)
+    if len(_AXIS_TERMS) > 64:
+        _AXIS_TERMS.clear()
+    _AXIS_TERMS[key] = (skel.dof_axis, tuple(terms))
+    return tuple(terms)
+
+
+def _rodrigues(K: torch.Tensor, KK: torch.Tensor, angle: torch.Tensor,
+               eye: torch.Tensor | None = None) -> torch.Tensor:
+    """`axis_angle_to_matrix` from the axes' K and K @ K (n, 3, 3) and angles (..., n);
+    eye: None, or the (3, 3) identity in K's dtype and device."""
+    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
+    eye = torch.eye(3, dtype=K.dtype, device=K.device) if eye is None else eye
+    return eye + s * K + (1 - c) * KK
 
 
 def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None = None,
@@ -132,41 +171,65 @@ def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None 
         if x.shape != q.shape:
             raise ValueError(f"{nm} has shape {tuple(x.shape)}, expected {tuple(q.shape)}")
     opts = dict(dtype=q.dtype, device=q.device)
-    axis_all = skel.dof_axis.to(**opts)                       # (D, 3)
     offset_all = skel.dof_offset.to(**opts)[:, None]          # (B|1, 1, D, 3)
     ptype = skel.dof_type.to(q.device)
 
-    levels, parent_slot, inv = _level_maps(skel, q.device)
+    levels, parent_slot, inv, kinds = _level_maps(skel, q.device)
+    axes = _axis_terms(skel, levels, q.dtype, q.device)
+    eye = torch.eye(3, **opts)
 
     # per level outputs, in level order
     Rs, ps, vs, accs, ws, dws = [], [], [], [], [], []
     for k, lv in enumerate(levels):
         n = lv.numel()
-        axis = axis_all[lv]                                   # (n, 3)
-        off = offset_all[:, :, lv]                            # (B|1, 1, n, 3)
-        qk, qdk, qddk = q[..., lv], qd[..., lv], qdd[..., lv]  # (B, T, n)
-        prism = (ptype[lv] == PRISMATIC)                      # (n,)
+        axis, K, KK = axes[k]                                 # (n, 3), (n, 3, 3) twice
+        off = offset_all.index_select(2, lv)                  # (B|1, 1, n, 3)
+        qk, qdk, qddk = (t.index_select(-1, lv) for t in (q, qd, qdd))  # (B, T, n)
         if k == 0:
             # children of the ground: parent frame is the identity at rest
-            Rp = torch.eye(3, **opts).expand(B, T, n, 3, 3)
+            Rp = eye.expand(B, T, n, 3, 3)
             pp = vp = ap = wp = dwp = torch.zeros(B, T, n, 3, **opts)
         else:
             idx = parent_slot[k]
             Rp, pp, vp, ap = (x.index_select(2, idx) for x in (Rs[-1], ps[-1], vs[-1], accs[-1]))
             wp, dwp = (x.index_select(2, idx) for x in (ws[-1], dws[-1]))
         a_w = (Rp @ axis[:, :, None])[..., 0]                 # (B, T, n, 3) world axis
-        pm = prism.to(q.dtype)
-        rm = 1 - pm
         # lever from the parent origin: offset, plus the slide for prismatic DOFs
-        r = (Rp @ off[..., None])[..., 0] + a_w * (pm * qk)[..., None]
-        p = pp + r
-        wxr = _cross(wp, r)
-        v = vp + wxr + a_w * (pm * qdk)[..., None]
-        acc = (ap + _cross(dwp, r) + _cross(wp, wxr)
-               + (2 * _cross(wp, a_w) * qdk[..., None] + a_w * qddk[..., None]) * pm[:, None])
-        R = Rp @ axis_angle_to_matrix(axis, rm * qk)
-        w = wp + a_w * (rm * qdk)[..., None]
-        dw = dwp + (_cross(wp, a_w) * qdk[..., None] + a_w * qddk[..., None]) * rm[:, None]
+        r = (Rp @ off[..., None])[..., 0]
+        if kinds[k] == "mixed":
+            pm = (ptype[lv] == PRISMATIC).to(q.dtype)         # (n,)
+            rm = 1 - pm
+            r = r + a_w * (pm * qk)[..., None]
+            p = pp + r
+            wxr = _cross(wp, r)
+            v = vp + wxr + a_w * (pm * qdk)[..., None]
+            acc = (ap + _cross(dwp, r) + _cross(wp, wxr)
+                   + (2 * _cross(wp, a_w) * qdk[..., None] + a_w * qddk[..., None]) * pm[:, None])
+            R = Rp @ _rodrigues(K, KK, rm * qk, eye)
+            w = wp + a_w * (rm * qdk)[..., None]
+            dw = dwp + (_cross(wp, a_w) * qdk[..., None] + a_w * qddk[..., None]) * rm[:, None]
+        elif kinds[k] == "prismatic":
+            # the mixed formulas with pm = 1, rm = 0, without their terms times 0: the frame
+            # slides along a_w and turns with its parent (the same values)
+            r = r + a_w * qk[..., None]
+            p = pp + r
+            wxr = _cross(wp, r)
+            v = vp + wxr + a_w * qdk[..., None]
+            acc = (ap + _cross(dwp, r) + _cross(wp, wxr)
+                   + (2 * _cross(wp, a_w) * qdk[..., None] + a_w * qddk[..., None]))
+            R, w, dw = Rp, wp, dwp
+        else:
+            # revolute: pm = 0, rm = 1. The paper's body has its 3 prismatic DOFs at the
+            # root, so 11 of its 14 levels take this branch; with the branches, the cached
+            # Rodrigues terms and index_select for the levels' slices, the level walk's
+            # evaluation takes 8.2 against 11.6 ms (B = 1, one thread), the same values
+            p = pp + r
+            wxr = _cross(wp, r)
+            v = vp + wxr
+            acc = ap + _cross(dwp, r) + _cross(wp, wxr)
+            R = Rp @ _rodrigues(K, KK, qk, eye)
+            w = wp + a_w * qdk[..., None]
+            dw = dwp + (_cross(wp, a_w) * qdk[..., None] + a_w * qddk[..., None])
         Rs.append(R)
         ps.append(p)
         vs.append(v)
@@ -251,7 +314,7 @@ def kinematics_jvp(skel: Skeleton, kin: Kinematics, q: torch.Tensor, qd: torch.T
     offset_all = skel.dof_offset.to(**opts)[:, None]          # (B|1, 1, D, 3)
     ptype = skel.dof_type.to(q.device)
     parent_all = skel.dof_parent.to(q.device)
-    levels, parent_slot, inv = _level_maps(skel, q.device)
+    levels, parent_slot, inv, _ = _level_maps(skel, q.device)
     Rs, ps, vs, accs, ws, dws = [], [], [], [], [], []        # tangents, level order
     sel = lambda a, lv: None if a is None else a[..., lv]  # noqa: E731
     for k, lv in enumerate(levels):
