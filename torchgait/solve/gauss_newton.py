@@ -60,6 +60,9 @@ _COLORINGS: dict = {}
 # (structure key, active cost terms) -> the LM factor's variable order and layouts
 # (`_factor_layout`)
 _ORDERS: dict = {}
+# (id of a colouring's colours (`_COLORINGS`), raw blocks' row counts) -> (those colours, the
+# sparse Jacobian's entry layout by blocks, `_LSQ._entry_layout`)
+_ENTRY_LAYOUTS: dict = {}
 # the structural pattern is the union of the significant entries of the dense Jacobian at
 # this many random points, the guess plus this much noise (lever-scaled units)
 _PATTERN_POINTS = 3
@@ -609,23 +612,35 @@ class _LSQ:
     def _entry_layout(self, widths: tuple) -> tuple:
         """For raw blocks of these row counts: per block (colour, row), the colour and the
         row within the block of each of its entries of the pattern's row-major layout (a
-        block's entries are contiguous in it, the blocks in order); con (nnz_c,), the
-        constraint rows' entries, and rc (nnz_c,) their constraint rows. Cached per widths."""
+        block's entries are contiguous in it, the blocks in order); k0, where the
+        constraint rows' entries begin (the cost rows come first, so the constraint rows'
+        entries are the layout's tail k0:), rc (nnz - k0,) their constraint rows, tol
+        (nnz - k0, 1) those rows' tolerances, and idx (2, nnz) the entries' rows and
+        columns. Cached per widths, the parts that do not depend on the tolerances per
+        structure too (a descent makes a new solver object for every solve)."""
         if widths not in self._layouts:
-            r, c = self.nz_rows, self.nz_cols
-            starts = [sum(widths[:i]) for i in range(len(widths) + 1)]
-            bounds = torch.searchsorted(r, torch.tensor(starts, device=r.device)).tolist()
-            entries = [(self.colors[c[bounds[i]:bounds[i + 1]]],
-                        r[bounds[i]:bounds[i + 1]] - starts[i]) for i in range(len(widths))]
-            con = (r >= widths[0]).nonzero().flatten()
-            self._layouts[widths] = (entries, con, r[con] - widths[0])
+            key = (id(self.colors), widths)
+            hit = _ENTRY_LAYOUTS.get(key)
+            if hit is None or hit[0] is not self.colors:
+                r, c = self.nz_rows, self.nz_cols
+                starts = [sum(widths[:i]) for i in range(len(widths) + 1)]
+                bounds = torch.searchsorted(r, torch.tensor(starts, device=r.device)).tolist()
+                entries = [(self.colors[c[bounds[i]:bounds[i + 1]]],
+                            r[bounds[i]:bounds[i + 1]] - starts[i]) for i in range(len(widths))]
+                k0 = bounds[1]
+                if len(_ENTRY_LAYOUTS) > 64:
+                    _ENTRY_LAYOUTS.clear()
+                hit = _ENTRY_LAYOUTS[key] = (self.colors, entries, k0, r[k0:] - widths[0],
+                                             torch.stack([r, c]))
+            entries, k0, rc, idx = hit[1:]
+            self._layouts[widths] = (entries, k0, rc, self.merit.tol.index_select(0, rc)[:, None],
+                                     idx)
         return self._layouts[widths]
 
     def _sparse_chunk(self, sub, x, lam, rho, clamp: bool, primal=None, w=None):
         blocks, Jb = self._compressed_raw(sub, x, lam, rho, primal)
         F, _, keep = self.rows_from_raw(torch.cat(blocks, 1), lam, rho, clamp, w)
-        r, c = self.nz_rows, self.nz_cols
-        entries, con, rc = self._entry_layout(tuple(b.shape[1] for b in blocks))
+        entries, k0, rc, tol, idx = self._entry_layout(tuple(b.shape[1] for b in blocks))
         # the pattern's entries block by block, (nnz, B): J[colour, :, row] of each block
         # (K, B, M_i), as flat offsets into it (torch.take: a quarter of advanced indexing's
         # time, the same values)
@@ -636,14 +651,13 @@ class _LSQ:
             for J, (k, m) in zip(Jb, entries, strict=True)])
         # the constraint rows' entries scaled by the operations the forward mode through
         # `residual_of` makes per entry (so the same bits)
-        v = (vals[con] / self.merit.tol[rc][:, None]) * rho.sqrt()[None, :]
+        v = (vals[k0:] / tol) * rho.sqrt()[None, :]
         if w is not None:
-            v = v * w[:, rc].t()
+            v = v * w.index_select(1, rc).t()
         if keep is not None:
-            v = torch.where(keep[:, rc].t(), v, torch.zeros_like(v))
-        vals = vals.index_copy(0, con, v)
+            v = torch.where(keep.index_select(1, rc).t(), v, torch.zeros_like(v))
+        vals = torch.cat([vals[:k0], v])
         M, n = self.pattern.shape
-        idx = torch.stack([r, c])
         # (r, c) come from nonzero() of the pattern, sorted row-major without repeats: the
         # tensor is coalesced as built (coalescing would sort the 82k entries again)
         return F, [torch.sparse_coo_tensor(idx, vals[:, b].contiguous(), (M, n),
