@@ -291,14 +291,16 @@ def test_level_branches_equal_the_mixed_formulas(kim_dict, monkeypatch, sliding)
                     spec.update(type="prismatic", axis=[0.3, 0, 1], limits=[-0.3, 0.3])
                     spec.pop("limits_deg", None)
     body = skeleton_from_dict(kim_dict)
-    kinds = km._level_maps(body, "cpu")[3]
+    kinds, same = km._level_maps(body, "cpu")[3:]
     assert kinds[:3] == ("prismatic",) * 3 and "revolute" in kinds
+    assert same[1:6] == (True,) * 5 and not same[6]    # the root chain; the hips and lumbar
     assert ("mixed" in kinds) == sliding
     real = km._level_maps
 
     def all_mixed(skel, device):
-        levels, parent_slot, inv, kinds = real(skel, device)
-        return levels, parent_slot, inv, ("mixed",) * len(kinds)
+        # every level by the general formulas, and every parent by index_select
+        levels, parent_slot, inv, kinds, same = real(skel, device)
+        return levels, parent_slot, inv, ("mixed",) * len(kinds), (False,) * len(same)
 
     for dtype in (torch.float64, torch.float32):
         q, qd, qdd = (t.to(dtype) for t in Trajectory(B=2, seed=21)(T_SAMPLES))

@@ -87,8 +87,10 @@ _LEVEL_MAPS: dict = {}
 
 def _level_maps(skel: Skeleton, device):
     """Level index tensors on `device`, the parent's slot in the previous level for each
-    level's DOFs, the permutation from level order back to DOF order, and each level's
-    kind: "revolute" or "prismatic" where all its DOFs are, else "mixed"."""
+    level's DOFs, the permutation from level order back to DOF order, each level's kind:
+    "revolute" or "prismatic" where all its DOFs are, else "mixed", and whether each level's
+    DOFs have the previous level's as their parents one to one, in order (its parent slots
+    are 0, 1, ...: the paper's body's single-DOF root chain and most limb levels)."""
     key = (id(skel.dof_levels), str(device))
     hit = _LEVEL_MAPS.get(key)
     if hit is not None and hit[0] is skel.dof_levels:
@@ -106,7 +108,12 @@ def _level_maps(skel: Skeleton, device):
     kinds = tuple("prismatic" if bool((types[lv.cpu()] == PRISMATIC).all()) else
                   "revolute" if not bool((types[lv.cpu()] == PRISMATIC).any()) else "mixed"
                   for lv in skel.dof_levels)
-    maps = (tuple(lv.to(device) for lv in skel.dof_levels), parent_slot, inv.to(device), kinds)
+    lvs = skel.dof_levels
+    same = (False,) + tuple(
+        lvs[k].numel() == lvs[k - 1].numel()
+        and bool((parent_slot[k].cpu() == torch.arange(lvs[k].numel())).all())
+        for k in range(1, len(lvs)))
+    maps = (tuple(lv.to(device) for lv in lvs), parent_slot, inv.to(device), kinds, same)
     if len(_LEVEL_MAPS) > 64:
         _LEVEL_MAPS.clear()
     _LEVEL_MAPS[key] = (skel.dof_levels, maps)
@@ -174,7 +181,7 @@ def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None 
     offset_all = skel.dof_offset.to(**opts)[:, None]          # (B|1, 1, D, 3)
     ptype = skel.dof_type.to(q.device)
 
-    levels, parent_slot, inv, kinds = _level_maps(skel, q.device)
+    levels, parent_slot, inv, kinds, same = _level_maps(skel, q.device)
     axes = _axis_terms(skel, levels, q.dtype, q.device)
     eye = torch.eye(3, **opts)
 
@@ -190,9 +197,12 @@ def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None 
             Rp = eye.expand(B, T, n, 3, 3)
             pp = vp = ap = wp = dwp = torch.zeros(B, T, n, 3, **opts)
         else:
-            idx = parent_slot[k]
-            Rp, pp, vp, ap = (x.index_select(2, idx) for x in (Rs[-1], ps[-1], vs[-1], accs[-1]))
-            wp, dwp = (x.index_select(2, idx) for x in (ws[-1], dws[-1]))
+            # a level whose parents are the previous level in order reads its outputs as they
+            # are (the copies index_select would make hold the same values in the same
+            # layout; an expanded view, the root's rotation, is still copied)
+            Rp, pp, vp, ap, wp, dwp = (
+                x if same[k] and x.is_contiguous() else x.index_select(2, parent_slot[k])
+                for x in (Rs[-1], ps[-1], vs[-1], accs[-1], ws[-1], dws[-1]))
         a_w = (Rp @ axis[:, :, None])[..., 0]                 # (B, T, n, 3) world axis
         # lever from the parent origin: offset, plus the slide for prismatic DOFs
         r = (Rp @ off[..., None])[..., 0]
@@ -314,7 +324,7 @@ def kinematics_jvp(skel: Skeleton, kin: Kinematics, q: torch.Tensor, qd: torch.T
     offset_all = skel.dof_offset.to(**opts)[:, None]          # (B|1, 1, D, 3)
     ptype = skel.dof_type.to(q.device)
     parent_all = skel.dof_parent.to(q.device)
-    levels, parent_slot, inv, _ = _level_maps(skel, q.device)
+    levels, parent_slot, inv = _level_maps(skel, q.device)[:3]
     Rs, ps, vs, accs, ws, dws = [], [], [], [], [], []        # tangents, level order
     sel = lambda a, lv: None if a is None else a[..., lv]  # noqa: E731
     for k, lv in enumerate(levels):
