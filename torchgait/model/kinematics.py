@@ -230,9 +230,11 @@ def forward_kinematics(skel: Skeleton, q: torch.Tensor, qd: torch.Tensor | None 
             R, w, dw = Rp, wp, dwp
         else:
             # revolute: pm = 0, rm = 1. The paper's body has its 3 prismatic DOFs at the
-            # root, so 11 of its 14 levels take this branch; with the branches, the cached
-            # Rodrigues terms and index_select for the levels' slices, the level walk's
-            # evaluation takes 8.2 against 11.6 ms (B = 1, one thread), the same values
+            # root, so 11 of its 14 levels take this branch. With the branches, the cached
+            # Rodrigues terms, index_select for the levels' slices and the parents read in
+            # place, the level walk's evaluation takes 0.66 of the time it took (10.6
+            # against 16.0 ms, B = 1, one thread, medians of 180 alternating calls), with
+            # the same values
             p = pp + r
             wxr = _cross(wp, r)
             v = vp + wxr
