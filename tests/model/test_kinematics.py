@@ -243,9 +243,8 @@ def test_whole_body_com_acceleration(fd_setup):
     torch.testing.assert_close(com, (m * kin.com_pos).sum(2) / m.sum(2), rtol=1e-14, atol=1e-15)
 
 
-def test_prismatic_dof_on_a_moving_parent(kim_dict):
-    """The paper's model has prismatic DOFs only at the root (no Coriolis term there); a model
-    with a sliding knee and elbow exercises the sliding terms v += a qd, acc += 2 w x a qd + a qdd."""
+def _sliding_knee_and_elbow(kim_dict):
+    """The paper's model with q14 and q20 (a knee and an elbow) made prismatic."""
     from torchgait.model.skeleton import skeleton_from_dict
 
     for s in kim_dict["segments"]:
@@ -253,7 +252,13 @@ def test_prismatic_dof_on_a_moving_parent(kim_dict):
             if spec["q"] in (14, 20):
                 spec.update(type="prismatic", axis=[0.3, 0, 1], limits=[-0.3, 0.3])
                 spec.pop("limits_deg", None)
-    slide = skeleton_from_dict(kim_dict)
+    return skeleton_from_dict(kim_dict)
+
+
+def test_prismatic_dof_on_a_moving_parent(kim_dict):
+    """The paper's model has prismatic DOFs only at the root (no Coriolis term there); a model
+    with a sliding knee and elbow exercises the sliding terms v += a qd, acc += 2 w x a qd + a qdd."""
+    slide = _sliding_knee_and_elbow(kim_dict)
     assert slide.dof_type[14] == 1 and slide.dof_type[20] == 1
     traj = Trajectory(B=2, seed=13)
     for h, order in ((1e-5, 1), (1e-4, 2)):
@@ -284,13 +289,7 @@ def test_level_branches_equal_the_mixed_formulas(kim_dict, monkeypatch, sliding)
     import torchgait.model.kinematics as km
     from torchgait.model.skeleton import skeleton_from_dict
 
-    if sliding:
-        for s in kim_dict["segments"]:
-            for spec in s["joint"]["dofs"]:
-                if spec["q"] in (14, 20):
-                    spec.update(type="prismatic", axis=[0.3, 0, 1], limits=[-0.3, 0.3])
-                    spec.pop("limits_deg", None)
-    body = skeleton_from_dict(kim_dict)
+    body = _sliding_knee_and_elbow(kim_dict) if sliding else skeleton_from_dict(kim_dict)
     kinds, same = km._level_maps(body, "cpu")[3:]
     assert kinds[:3] == ("prismatic",) * 3 and "revolute" in kinds
     assert same[1:6] == (True,) * 5 and not same[6]    # the root chain; the hips and lumbar
