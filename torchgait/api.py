@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import torch
 
-from .config import RunConfig, Variant, expand_variants
+from .config import CONTINUATION_TRANSFERS, RunConfig, Variant, expand_variants
 from .dynamics import slope_gravity
 from .gait.guess import initial_guess
 from .gait.problem import GaitProblem, ProblemSettings
@@ -268,16 +268,13 @@ def _starts(P: GaitProblem, base: RunConfig) -> torch.Tensor:
     return initial_guess(P)
 
 
-TRANSFERS = ("auto", "solution", "correction")
-
-
 def transfer_mode(va: Variant, vb: Variant, transfer: str = "auto") -> str:
     """How variant vb starts from variant va's solution (solver.continuation_transfer):
     "solution" or "correction" as given; "auto" is "correction" where the two bodies differ
     (their model sections: stature, mass, segment factors), else "solution"."""
-    if transfer not in TRANSFERS:
+    if transfer not in CONTINUATION_TRANSFERS:
         raise ValueError(f"solver.continuation_transfer = {transfer!r}: must be one of "
-                         f"{', '.join(TRANSFERS)}")
+                         f"{', '.join(CONTINUATION_TRANSFERS)}")
     if transfer == "auto":
         return "correction" if va.config.model != vb.config.model else "solution"
     return transfer

@@ -95,6 +95,8 @@ CONSTRAINT_FAMILIES = ("zmp", "fca", "joint_limits", "toe_target", "static_veloc
                        "swing_clearance", "duration")
 COST_TERMS = ("utp", "joint_acceleration", "total_time")
 YAW_ROWS = ("split", "abs")
+# solver.continuation_transfer: how a variant starts from its neighbour (api.transfer_mode)
+CONTINUATION_TRANSFERS = ("auto", "solution", "correction")
 
 # short names of sweep axes -> key paths
 SWEEP_ALIASES = {
@@ -665,7 +667,7 @@ _SCHEMA: dict[str, Any] = {
         "warm_start": _warm_start,
         "continuation": _opt_str,
         "continuation_heads": _opt_str,
-        "continuation_transfer": _choice("auto", "solution", "correction"),
+        "continuation_transfer": _choice(*CONTINUATION_TRANSFERS),
     },
     "output": {
         "rate_hz": _num(gt=0, unit="Hz"),
